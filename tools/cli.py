@@ -13,6 +13,8 @@ import sys
 
 COMMAND_MODULES = [
     "tools.cmd_patient",
+    "tools.cmd_bench",
+    "tools.cmd_demo",
 ]
 
 
