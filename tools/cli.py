@@ -11,15 +11,13 @@ import argparse
 import importlib
 import sys
 
+from tools.usage import UsageError  # noqa: F401  (re-exported for the commands)
+
 COMMAND_MODULES = [
     "tools.cmd_patient",
     "tools.cmd_bench",
     "tools.cmd_demo",
 ]
-
-
-class UsageError(Exception):
-    """A mistake in the command line or a file it names: one line, exit 2."""
 
 
 def build_parser() -> argparse.ArgumentParser:

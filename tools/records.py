@@ -1,0 +1,100 @@
+"""Reading the records of a session (DESIGN.md, "The record of a session").
+
+The trend is `trend.csv`: a header line, then one row per simulated second.
+Columns the metrics and plots rely on (TREND_COLUMNS); the rig may write more,
+which are read too.
+
+`read_trend(path)` returns the trend as columns: `{name: numpy array}`.
+- numeric columns become float arrays; an empty cell (the sensor was off, the
+  pump did not answer) becomes NaN;
+- `phase` and `alarms` are always string arrays (empty cell -> "");
+- any other column with a cell that is not a number is kept as strings, so a
+  column the rig adds later never makes a record unreadable.
+
+A session that crashed mid-write leaves a last line without its newline. The
+writer ends every row with one, so an unterminated last line is incomplete by
+definition and is dropped (a truncated number cannot be told from a whole one).
+A row in the middle with the wrong number of fields is a damaged file: that
+raises ValueError naming the line.
+"""
+from __future__ import annotations
+
+import csv
+import io
+import math
+from collections.abc import Iterable, Mapping
+from pathlib import Path
+
+import numpy as np
+
+# What the rig writes (issue 6, DESIGN.md): t_s first, `rate_mg_min` is the
+# rate the pump delivered, `rate_cmd_mg_min` the one the controller commanded.
+TREND_COLUMNS = (
+    "t_s", "bis_true", "bis_measured", "ce_ug_ml", "cp_ug_ml",
+    "rate_cmd_mg_min", "rate_mg_min", "infused_ml", "alarms", "phase",
+)
+STRING_COLUMNS = frozenset({"phase", "alarms"})
+
+Trend = dict[str, np.ndarray]
+
+
+def read_trend(path: str | Path) -> Trend:
+    """Read a trend CSV into columns (see the module's docstring)."""
+    path = Path(path)
+    with open(path, newline="", encoding="utf-8") as handle:
+        text = handle.read()
+    return parse_trend(text, source=str(path))
+
+
+def parse_trend(text: str, source: str = "trend") -> Trend:
+    """The same as read_trend, from the file's text."""
+    if text and not text.endswith(("\n", "\r")):
+        # Incomplete last line of a crashed writer: drop it.
+        cut = max(text.rfind("\n"), text.rfind("\r"))
+        text = text[: cut + 1]
+    rows = list(csv.reader(io.StringIO(text, newline="")))
+    if not rows or not rows[0]:
+        raise ValueError(f"{source}: no header line (empty trend)")
+    header = [name.strip() for name in rows[0]]
+    body = [row for row in rows[1:] if row]  # tolerate blank lines
+    for number, row in enumerate(body, start=2):
+        if len(row) != len(header):
+            raise ValueError(
+                f"{source}: line {number} has {len(row)} fields, the header has {len(header)}"
+            )
+    cells = {name: [row[i] for row in body] for i, name in enumerate(header)}
+    return {name: _column(name, values) for name, values in cells.items()}
+
+
+def columns_from_rows(rows: Iterable[Mapping[str, object]] | Mapping[str, object]) -> Trend:
+    """Columns from rows in memory (dicts as csv.DictReader or a rig gives them),
+    or from a mapping of column -> sequence. Same typing rules as read_trend;
+    None counts as an empty cell."""
+    if isinstance(rows, Mapping):
+        return {name: _column(name, list(values)) for name, values in rows.items()}
+    rows = list(rows)
+    names: list[str] = []
+    for row in rows:
+        for name in row:
+            if name not in names:
+                names.append(name)
+    return {name: _column(name, [row.get(name) for row in rows]) for name in names}
+
+
+def _column(name: str, values: list) -> np.ndarray:
+    if name in STRING_COLUMNS:
+        return np.array(["" if v is None else str(v) for v in values], dtype=str)
+    try:
+        return np.array([_to_float(v) for v in values], dtype=float)
+    except ValueError:
+        return np.array(["" if v is None else str(v) for v in values], dtype=str)
+
+
+def _to_float(value) -> float:
+    if value is None:
+        return math.nan
+    if isinstance(value, str):
+        value = value.strip()
+        if value == "":
+            return math.nan
+    return float(value)
