@@ -17,6 +17,9 @@ COMMAND_MODULES = [
     "tools.cmd_patient",
     "tools.cmd_bench",
     "tools.cmd_demo",
+    "tools.cmd_canbus",
+    "tools.cmd_decode",
+    "tools.cmd_scenarios",
 ]
 
 
