@@ -725,7 +725,7 @@ def error_reply_for(error: AsenaError) -> ErrorReply | None:
 # --- parsing commands (pump side) ---------------------------------------------------
 def _parse_rate_set(args, rate_max_ml_h):
     if len(args) != 2 or args[1] != "ml/h":
-        return error_reply("INF_RATE", ErrorCode.BAD_ARGUMENT, "expected INF_RATE^<rate>^ml/h")
+        return error_reply("INF_RATE", ErrorCode.BAD_ARGUMENT, "expected fields INF_RATE, <rate>, ml/h")
     rate = parse_decimal(args[0], RATE_DECIMALS)
     if rate is None:
         return error_reply("INF_RATE", ErrorCode.BAD_ARGUMENT, "rate is not a number")
@@ -743,7 +743,7 @@ def _remote_parser(cls):
         if len(args) == 2 and args[0] == "ENABLED" and args[1]:
             return cls(True, args[1])
         return error_reply(cls.NAME, ErrorCode.BAD_ARGUMENT,
-                           "expected ENABLED^<key> or DISABLED")
+                           "expected fields ENABLED, <key> or DISABLED")
     return parse
 
 
@@ -914,3 +914,64 @@ def parse_reply(frame: AsenaFrame) -> Reply | UnparsedReply:
         return parser(frame.args)
     except _Bad as bad:
         return UnparsedReply(frame.fields, f"{frame.command}: {bad}")
+
+
+# --- project extensions (not in any public capture of a real GH) ----------------------
+# A real GH's drug library shows the drug's name (INF field 6) but no public
+# driver reads a concentration from the pump, and no public command
+# acknowledges an alarm. The project adds two commands, clearly outside the
+# recorded protocol (EXTENSION_COMMAND_TYPES, EXTENSION_REPLY_TYPES; see
+# protocol/spec/asena.md, "Project extensions"). A real GH answers them with
+# its own error; a host then falls back to a configured concentration.
+CONCENTRATION_DECIMALS = 3
+
+
+@dataclass(frozen=True)
+class ConcentrationQuery(AsenaCommand):
+    """`INF_CONC`: the drug concentration the pump was programmed with (project)."""
+
+    NAME: ClassVar[str] = "INF_CONC"
+
+
+@dataclass(frozen=True)
+class AlarmAck(AsenaCommand):
+    """`ALARM_ACK`: acknowledge the latched alarms whose cause is gone (project)."""
+
+    NAME: ClassVar[str] = "ALARM_ACK"
+    NEEDS_REMOTE: ClassVar[bool] = True
+
+
+@dataclass(frozen=True)
+class ConcentrationReply(AsenaReply):
+    """`INF_CONC^<mg/ml, 3 dp>^mg/ml` (project)."""
+
+    NAME: ClassVar[str] = "INF_CONC"
+    concentration_mg_ml: float
+
+    def fields(self):
+        return (self.NAME, format_decimal(self.concentration_mg_ml, CONCENTRATION_DECIMALS), "mg/ml")
+
+
+@dataclass(frozen=True)
+class AlarmAckReply(AsenaReply):
+    """`ALARM_ACK`: done; ALARM tells what is still latched (project)."""
+
+    NAME: ClassVar[str] = "ALARM_ACK"
+
+
+EXTENSION_COMMAND_TYPES: tuple[type, ...] = (ConcentrationQuery, AlarmAck)
+EXTENSION_REPLY_TYPES: tuple[type, ...] = (ConcentrationReply, AlarmAckReply)
+
+
+def _reply_concentration(args):
+    _expect(args, 2, {1: "mg/ml"})
+    value = _need(parse_decimal(args[0], CONCENTRATION_DECIMALS), "concentration is not a number")
+    if not value > 0:
+        raise _Bad("concentration must be > 0")
+    return ConcentrationReply(value)
+
+
+_COMMAND_PARSERS["INF_CONC"] = _no_args(ConcentrationQuery)
+_COMMAND_PARSERS["ALARM_ACK"] = _no_args(AlarmAck)
+_REPLY_PARSERS["INF_CONC"] = _reply_concentration
+_REPLY_PARSERS["ALARM_ACK"] = _echo(AlarmAckReply)

@@ -1,0 +1,384 @@
+"""The controller's driver for a syringe pump speaking Alaris Asena GH serial
+(protocol/spec/asena.md), as a host talks to a real pump: request/reply,
+one command at a time, each waiting for its reply.
+
+    pump = AsenaPumpClient("/tmp/hil-rig/pump")
+    info = pump.connect()              # serial, key, remote control, limits, concentration
+    result = pump.cycle(20.0)          # mg/min -> INF_RATE^120.00^ml/h at 10 mg/ml
+    pump.cycle(0.0)                    # INF_STOP (the wire refuses 0 ml/h)
+    pump.close()
+
+One control cycle (`cycle(rate_mg_min)`) is: the keep-alive
+`REMOTE_CTRL^ENABLED^<key>`, the status `INF`, `INF_START` if the rate is > 0
+and the pump is not infusing, and last the terminal command `INF_RATE^x.xx^ml/h`
+(rate > 0) or `INF_STOP` (rate == 0). The terminal command is always the last
+frame of the cycle: the rig closes its lockstep window on it. A cycle must come
+at least once per `info.response_max_ms` (the pump's watchdog, which it reports
+in COMMS_RESPONSE_MAX), or the pump raises AL_COMTO and stops; `keep_alive()`
+alone is enough between cycles.
+
+Units: mg/min in, ml/h on the wire, converted with the concentration read from
+the pump (`INF_CONC`, a project extension; a pump that does not know it, such
+as a real GH, answers UNKNOWN_COMMAND and the `concentration_mg_ml` given to
+the constructor is used, or connect() fails saying so). A rate that converts
+to less than the pump's minimum (0.1 ml/h, i.e. 0.0167 mg/min at 10 mg/ml) is
+commanded as a stop; nothing is clamped up or down, so a rate above the
+syringe's limit comes back as the pump's OUT_OF_RANGE error.
+
+Failures:
+- a command with no reply within `reply_timeout_s` (wall clock, default
+  0.5 s as the drivers allow; `retries` re-sends, default 0) raises
+  `PumpTimeout`: a silent pump is detected within
+  (retries + 1) * reply_timeout_s of the command being sent;
+- a port that fails (the pty vanished: the rig or the pump restarted) raises
+  `PumpPortLost`; `reopen()` waits for the port to come back (the path may now
+  lead to a new pts) and runs connect() again;
+- the pump's refusals come back as `ErrorReply` in the results (cycle) or as
+  `PumpProtocolError` (queries, connect), never silently.
+Never imports emulators/.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import serial
+
+from protocol import asena as a
+from protocol.asena import ErrorCode
+from protocol.links import ASENA_BAUD, LinkError, open_serial
+
+READ_SLICE_S = 0.02     # granularity of the reply wait (a read returns as soon as bytes arrive)
+
+
+class PumpCommError(Exception):
+    """Base of the client's failures."""
+
+
+class PumpTimeout(PumpCommError):
+    def __init__(self, command: str, timeout_s: float, attempts: int):
+        super().__init__(f"Asena pump: no reply to {command} within {timeout_s:g} s "
+                         f"({attempts} attempt{'s' if attempts > 1 else ''})")
+        self.command = command
+        self.timeout_s = timeout_s
+
+
+class PumpPortLost(PumpCommError):
+    def __init__(self, port: str, reason: str):
+        super().__init__(f"Asena pump port {port}: {reason}")
+        self.port = port
+
+
+class PumpProtocolError(PumpCommError):
+    """The pump answered, but not what the operation needs (an error reply, an unreadable one)."""
+
+    def __init__(self, command: str, reply):
+        super().__init__(f"Asena pump answered {command} with {reply}")
+        self.command = command
+        self.reply = reply
+
+
+@dataclass(frozen=True)
+class PumpInfo:
+    """What connect() learned."""
+
+    serial: str
+    key: str
+    protocol_version: str
+    response_max_ms: int            # the pump's keep-alive watchdog
+    rate_max_ml_h: float            # the syringe's limit
+    syringe: a.SyringeStatusReply
+    concentration_mg_ml: float
+    concentration_source: str       # "pump" (INF_CONC) or "configured"
+    rate_min_ml_h: float = a.RATE_MIN_ML_H
+
+    def mg_min_to_ml_h(self, rate_mg_min: float) -> float:
+        return rate_mg_min * 60.0 / self.concentration_mg_ml
+
+    def ml_h_to_mg_min(self, rate_ml_h: float) -> float:
+        return rate_ml_h * self.concentration_mg_ml / 60.0
+
+    @property
+    def rate_min_mg_min(self) -> float:
+        return self.ml_h_to_mg_min(self.rate_min_ml_h)
+
+    @property
+    def rate_max_mg_min(self) -> float:
+        return self.ml_h_to_mg_min(self.rate_max_ml_h)
+
+
+@dataclass(frozen=True)
+class CycleResult:
+    """What the pump answered to one cycle."""
+
+    rate_cmd_mg_min: float          # what the caller asked for
+    command: str                    # the terminal command sent: INF_RATE or INF_STOP
+    rate_ml_h: float | None         # what the pump took (0.0 after INF_STOP); None if refused
+    rate_mg_min: float | None
+    started: bool                   # INF_START was sent (and accepted) in this cycle
+    status: a.StatusReply | None    # INF before the terminal command (None if unreadable)
+    errors: tuple = ()              # every ErrorReply / UnparsedReply of the cycle, in order
+
+    @property
+    def ok(self) -> bool:
+        return self.rate_ml_h is not None
+
+    @property
+    def error(self):
+        """The refusal of the terminal command, else the first refusal of the cycle, else None."""
+        return self.errors[-1] if self.errors else None
+
+
+class AsenaPumpClient:
+    def __init__(self, port: str, baudrate: int = ASENA_BAUD,
+                 reply_timeout_s: float = a.REPLY_TIMEOUT_S, retries: int = 0,
+                 concentration_mg_ml: float | None = None):
+        if not (isinstance(reply_timeout_s, (int, float)) and reply_timeout_s > 0):
+            raise ValueError(f"AsenaPumpClient reply_timeout_s must be > 0 s, got {reply_timeout_s!r}")
+        if isinstance(retries, bool) or not isinstance(retries, int) or retries < 0:
+            raise ValueError(f"AsenaPumpClient retries must be an integer >= 0, got {retries!r}")
+        if concentration_mg_ml is not None and not (
+                isinstance(concentration_mg_ml, (int, float)) and concentration_mg_ml > 0):
+            raise ValueError(f"AsenaPumpClient concentration_mg_ml must be > 0 or None, "
+                             f"got {concentration_mg_ml!r}")
+        self.port = port
+        self.baudrate = baudrate
+        self.reply_timeout_s = float(reply_timeout_s)
+        self.retries = retries
+        self.configured_concentration_mg_ml = concentration_mg_ml
+        self.info: PumpInfo | None = None
+        self.last_status: a.StatusReply | None = None
+        self.stale_replies = 0          # replies that came too late or unasked, discarded
+        self.timeouts = 0
+        self._ser = None
+        self._decoder = a.AsenaDecoder()
+
+    # -- port ---------------------------------------------------------------------------------
+    @property
+    def is_open(self) -> bool:
+        return self._ser is not None
+
+    def open(self) -> None:
+        if self._ser is None:
+            try:
+                self._ser = open_serial(self.port, self.baudrate, timeout_s=READ_SLICE_S)
+            except LinkError as error:
+                raise PumpPortLost(self.port, str(error)) from error
+            self._decoder = a.AsenaDecoder()
+
+    def _drop_port(self) -> None:
+        if self._ser is not None:
+            try:
+                self._ser.close()
+            except (serial.SerialException, OSError):
+                pass
+            self._ser = None
+
+    def close(self, release: bool = True) -> None:
+        """Hand remote control back (REMOTE_CTRL^DISABLED, best effort), close the port."""
+        if self._ser is not None and release and self.info is not None:
+            try:
+                self._transact(a.RemoteCtrl(False))
+            except PumpCommError:
+                pass
+        self._drop_port()
+
+    def reopen(self, wait_s: float = 5.0) -> PumpInfo:
+        """The port vanished (device restart): wait up to wait_s for it, then connect() again."""
+        self._drop_port()
+        deadline = time.monotonic() + wait_s
+        while True:
+            try:
+                return self.connect()
+            except (PumpPortLost, PumpTimeout):
+                self._drop_port()
+                if time.monotonic() >= deadline:
+                    raise
+                time.sleep(0.05)
+
+    def reinitialise(self, wait_s: float = 5.0) -> PumpInfo:
+        """The supervisor's "re-initialise the pump" (same name as the CAN client's)."""
+        return self.reopen(wait_s)
+
+    # -- start-up -------------------------------------------------------------------------------
+    def connect(self) -> PumpInfo:
+        """Open the port, learn the serial number and key, take remote control, read
+        the protocol version, watchdog, rate limit, syringe and concentration."""
+        self.open()
+        serial_no = self._expect(a.InstSerialNoQuery(), a.SerialNoReply).serial
+        key = a.remote_key(serial_no)
+        self._expect(a.RemoteCtrl(True, key), a.RemoteCtrlReply)
+        version = self._expect(a.CommsProtocolQuery(), a.CommsProtocolReply).version
+        response_max = self._expect(a.CommsResponseMaxQuery(), a.CommsResponseMaxReply).response_max_ms
+        rate_max = self._expect(a.RateMaxSyringeQuery(), a.RateMaxSyringeReply).rate_max_ml_h
+        syringe = self._expect(a.SyringeStatusQuery(), a.SyringeStatusReply)
+        reply = self._transact(a.ConcentrationQuery())
+        if isinstance(reply, a.ConcentrationReply):
+            concentration, source = reply.concentration_mg_ml, "pump"
+        elif (isinstance(reply, a.ErrorReply) and reply.code == ErrorCode.UNKNOWN_COMMAND
+              and self.configured_concentration_mg_ml is not None):
+            concentration, source = float(self.configured_concentration_mg_ml), "configured"
+        else:
+            raise PumpProtocolError(
+                "INF_CONC", f"{reply} (the pump cannot tell its concentration: give "
+                            f"AsenaPumpClient(concentration_mg_ml=...))")
+        self.info = PumpInfo(serial_no, key, version, response_max, rate_max, syringe,
+                             concentration, source)
+        self.last_status = None
+        return self.info
+
+    # -- conversions ------------------------------------------------------------------------------
+    @property
+    def concentration_mg_ml(self) -> float:
+        return self._info().concentration_mg_ml
+
+    def mg_min_to_ml_h(self, rate_mg_min: float) -> float:
+        return self._info().mg_min_to_ml_h(rate_mg_min)
+
+    def ml_h_to_mg_min(self, rate_ml_h: float) -> float:
+        return self._info().ml_h_to_mg_min(rate_ml_h)
+
+    # -- the control cycle --------------------------------------------------------------------------
+    def cycle(self, rate_mg_min: float) -> CycleResult:
+        """Keep-alive, status, INF_START if needed, then INF_RATE or INF_STOP (last)."""
+        if not (isinstance(rate_mg_min, (int, float)) and rate_mg_min >= 0
+                and rate_mg_min < float("inf")):
+            raise ValueError(f"rate_mg_min must be a finite number >= 0, got {rate_mg_min!r}")
+        info = self._info()
+        errors = []
+        keep = self._transact(a.RemoteCtrl(True, info.key))
+        if not isinstance(keep, a.RemoteCtrlReply):
+            errors.append(keep)
+        status = self._transact(a.StatusQuery())
+        if isinstance(status, a.StatusReply):
+            self.last_status = status
+        else:
+            errors.append(status)
+            status = None
+        rate_ml_h = self.mg_min_to_ml_h(rate_mg_min)
+        # What the wire would carry (2 dp, half-up); below the minimum it is a stop.
+        wire_ml_h = a.parse_decimal(a.format_decimal(rate_ml_h, a.RATE_DECIMALS), a.RATE_DECIMALS)
+        started = False
+        if wire_ml_h >= a.RATE_MIN_ML_H:
+            if status is None or not status.running:
+                reply = self._transact(a.InfStart())
+                started = isinstance(reply, a.InfStartReply)
+                if not started:
+                    errors.append(reply)
+            reply = self._transact(a.RateSet(rate_ml_h))
+            command = "INF_RATE"
+            taken = reply.rate_ml_h if isinstance(reply, a.RateReply) else None
+        else:
+            reply = self._transact(a.InfStop())
+            command = "INF_STOP"
+            taken = 0.0 if isinstance(reply, a.InfStopReply) else None
+        if taken is None:
+            errors.append(reply)
+        return CycleResult(rate_mg_min, command, taken,
+                           None if taken is None else self.ml_h_to_mg_min(taken),
+                           started, status, tuple(errors))
+
+    def keep_alive(self):
+        """REMOTE_CTRL^ENABLED^key alone: RemoteCtrlReply, or the ErrorReply."""
+        return self._transact(a.RemoteCtrl(True, self._info().key))
+
+    # -- queries and single operations ---------------------------------------------------------------
+    def status(self) -> a.StatusReply:
+        self.last_status = self._expect(a.StatusQuery(), a.StatusReply)
+        return self.last_status
+
+    def rate_ml_h(self) -> float:
+        """The programmed rate (INF_RATE query)."""
+        return self._expect(a.RateQuery(), a.RateReply).rate_ml_h
+
+    def volume_infused_ml(self) -> float:
+        return self._expect(a.VolumeInfusedQuery(), a.VolumeInfusedReply).volume_infused_ml
+
+    def alarm(self) -> a.AlarmReply:
+        return self._expect(a.AlarmQuery(), a.AlarmReply)
+
+    def acknowledge_alarms(self) -> a.AlarmReply:
+        """ALARM_ACK (project extension), then ALARM: what is still latched."""
+        self._expect(a.AlarmAck(), a.AlarmAckReply)
+        return self.alarm()
+
+    def stop(self) -> None:
+        self._expect(a.InfStop(), a.InfStopReply)
+
+    def clear_volume_infused(self) -> None:
+        self._expect(a.VolumeInfusedClear(), a.VolumeInfusedClearReply)
+
+    # -- request/reply -------------------------------------------------------------------------------
+    def _info(self) -> PumpInfo:
+        if self.info is None:
+            raise PumpCommError("Asena pump: connect() first")
+        return self.info
+
+    def _expect(self, command, reply_type):
+        reply = self._transact(command)
+        if not isinstance(reply, reply_type):
+            raise PumpProtocolError(command.NAME, reply)
+        return reply
+
+    def transact(self, command):
+        """Send one command, return its reply (typed, ErrorReply or UnparsedReply)."""
+        return self._transact(command)
+
+    def _transact(self, command):
+        if self._ser is None:
+            raise PumpPortLost(self.port, "not open (connect() or reopen())")
+        frame = a.encode_command(command)
+        for _attempt in range(self.retries + 1):
+            self._discard_stale()
+            self._write(frame)
+            reply = self._await_reply(command.NAME, time.monotonic() + self.reply_timeout_s)
+            if reply is not None:
+                return reply
+        self.timeouts += 1
+        raise PumpTimeout(command.NAME, self.reply_timeout_s, self.retries + 1)
+
+    def _await_reply(self, name: str, deadline: float):
+        while True:
+            found = None
+            for frame in self._decoder.feed(self._read()):
+                reply = a.parse_reply(frame)
+                if found is None and _answers(reply, frame, name):
+                    found = reply
+                else:
+                    self.stale_replies += 1   # the pump replies once; anything else is late or unasked
+            if found is not None:
+                return found
+            if time.monotonic() >= deadline:
+                return None
+
+    def _discard_stale(self) -> None:
+        try:
+            waiting = self._ser.in_waiting
+        except (serial.SerialException, OSError) as error:
+            self._lost(error)
+        if waiting:
+            self.stale_replies += len(self._decoder.feed(self._read()))
+
+    def _read(self) -> bytes:
+        try:
+            return self._ser.read(self._ser.in_waiting or 1)
+        except (serial.SerialException, OSError) as error:
+            self._lost(error)
+
+    def _write(self, data: bytes) -> None:
+        try:
+            self._ser.write(data)
+        except (serial.SerialException, OSError) as error:
+            self._lost(error)
+
+    def _lost(self, error) -> None:
+        self._drop_port()
+        raise PumpPortLost(self.port, f"{error} (device restarted? use reopen())") from error
+
+
+def _answers(reply, frame: a.AsenaFrame, name: str) -> bool:
+    """Is this the reply to command `name`? Replies echo the name; an error reply
+    names it, or `?` when the pump could not read our frame."""
+    if isinstance(reply, a.ErrorReply):
+        return reply.command in (name, "?")
+    return frame.command == name
