@@ -1,0 +1,502 @@
+"""The controller's driver for the syringe pump over CANopen (protocol/spec/canopen-pump.md).
+
+A stock canopen `RemoteNode` built from the EDS alone, on a `canopen.Network`
+with its normal Notifier thread. Time is the bus's: the SYNC count (one SYNC
+per simulation tick, Ts = 1 s), never the wall clock; the client's own
+heartbeat is produced on SYNC, not by canopen's wall-clock heartbeat thread.
+
+Use, one control cycle per SYNC:
+
+    client = CanopenPumpClient(endpoints["can"], endpoints["pump_node_id"], endpoints["pump_eds"])
+    client.connect()                      # boot-up/heartbeat, SDO reads, 0x1016, NMT start
+    while True:
+        sync = client.wait_sync(2.0)      # None: no SYNC (rig gone or stopped)
+        ...                               # read BIS, decide (client.status is this SYNC's)
+        client.command_rate(rate_mg_min)  # exactly one RPDO1 per call, once per SYNC
+
+- The heartbeat is sent by `wait_sync` when it hands a SYNC to the control
+  loop (every `heartbeat_period_syncs`), so a loop that hangs stops the
+  heartbeat and the pump declares the controller lost (consumer time
+  `consumer_timeout_ms` of bus time, written to the pump's 0x1016 at connect).
+- mg/min <-> ml/h uses the concentration READ FROM THE PUMP (0x2000) at connect.
+- `command_rate` sends START as a rising edge when the pump is not infusing and
+  no stopping alarm is latched, `command_stop` holds STOP; `acknowledge_alarms`
+  and `clear_volume` put their bit (an edge) into the next RPDO.
+- Out-of-range setpoints are sent as asked: the pump refuses them (status bit,
+  EMCY 0xFF04), it never clamps, and neither does this client.
+- A silent pump: `pump_alive(now_sync)` is False once no heartbeat has been
+  seen for more than `pump_timeout_syncs` SYNCs (default: two producer periods
+  + 1, i.e. 3 SYNCs = 3 s of bus time with the pump's 1000 ms). If the SYNCs
+  stop too, `wait_sync` returns None after its wall-clock timeout.
+- A pump reboot (boot-up seen again, or a heartbeat in PRE-OPERATIONAL after
+  we started it) sets `pump_rebooted`; `reinitialise()` redoes the SDO
+  configuration and NMT start. With `auto_reinitialise=True`, `wait_sync`
+  does it by itself on the next SYNC (SDO cannot run in the notifier thread).
+
+Never imports emulators/ (the controller is tested against the rig's wire only).
+"""
+from __future__ import annotations
+
+import logging
+import math
+import queue
+import threading
+import time
+from dataclasses import dataclass
+
+import can
+import canopen
+from canopen.sdo import SdoAbortedError, SdoCommunicationError
+
+from protocol import pump_profile as pp
+from protocol.links import open_can
+
+log = logging.getLogger("hil.pump_can_client")
+
+SYNC_PERIOD_S = 1.0          # simulation seconds per SYNC (the rig's Ts)
+DEFAULT_BOOTUP_WAIT_S = 1.0
+DEFAULT_SDO_TIMEOUT_S = 1.0
+DEFAULT_STATUS_WAIT_S = 0.05
+_STOPPING_FLAGS = int(pp.STOPPING_ALARMS | pp.Alarm.COMMS_LOST)
+
+
+class PumpNotResponding(RuntimeError):
+    """The pump did not answer during connect/reinitialise."""
+
+
+@dataclass(frozen=True)
+class PumpInfo:
+    """What connect() read from the pump over SDO."""
+
+    vendor_id: int
+    product_code: int
+    revision: int
+    serial_number: int
+    device_name: str
+    concentration_mg_ml: float
+    syringe_ml: int
+    rate_min_ml_h: float
+    rate_max_ml_h: float
+    producer_heartbeat_ms: int
+    alarm_flags: int
+
+    def mg_min_to_ml_h(self, rate_mg_min: float) -> float:
+        return rate_mg_min * 60.0 / self.concentration_mg_ml
+
+    def ml_h_to_mg_min(self, rate_ml_h: float) -> float:
+        return rate_ml_h * self.concentration_mg_ml / 60.0
+
+    @property
+    def rate_min_mg_min(self) -> float:
+        return self.ml_h_to_mg_min(self.rate_min_ml_h)
+
+    @property
+    def rate_max_mg_min(self) -> float:
+        return self.ml_h_to_mg_min(self.rate_max_ml_h)
+
+
+@dataclass(frozen=True)
+class PumpCanStatus:
+    """The latest TPDO1-3, decoded; `sync` is the SYNC count they came after."""
+
+    sync: int
+    status_word: int
+    rate_actual_ml_h: float
+    rate_actual_mg_min: float
+    infused_ml: float | None
+    remaining_ml: float | None
+    pressure_mmhg: int | None
+    alarm_flags: int | None
+    error_register: int | None
+
+    def has(self, bit: pp.Status) -> bool:
+        return bool(self.status_word & bit)
+
+    @property
+    def infusing(self) -> bool:
+        return self.has(pp.Status.INFUSING)
+
+    @property
+    def alarm_active(self) -> bool:
+        return self.has(pp.Status.ALARM_ACTIVE)
+
+    @property
+    def remote_ok(self) -> bool:
+        return self.has(pp.Status.REMOTE_OK)
+
+    @property
+    def setpoint_refused(self) -> bool:
+        return self.has(pp.Status.SETPOINT_REFUSED)
+
+    @property
+    def command_refused(self) -> bool:
+        return self.has(pp.Status.COMMAND_REFUSED)
+
+    @property
+    def alarms(self) -> pp.Alarm:
+        return pp.Alarm(self.alarm_flags or 0)
+
+
+@dataclass(frozen=True)
+class PumpEmergency:
+    """One EMCY from the pump. code 0x0000: an alarm cleared (see alarm_flags)."""
+
+    sync: int
+    code: int
+    error_register: int
+    alarm_flags: int | None
+
+    @property
+    def alarms(self) -> pp.Alarm:
+        return pp.Alarm(self.alarm_flags or 0)
+
+
+def _check_int(name: str, value, low: int, high: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
+        raise ValueError(f"{name}: must be an integer {low}..{high}, got {value!r}")
+    return value
+
+
+class CanopenPumpClient:
+    def __init__(self, can_config: dict, node_id: int, eds_path: str,
+                 own_node_id: int = pp.CONTROLLER_NODE_ID, heartbeat_period_syncs: int = 1,
+                 consumer_timeout_ms: int = 3000, pump_timeout_syncs: int | None = None,
+                 auto_reinitialise: bool = False, bootup_wait_s: float = DEFAULT_BOOTUP_WAIT_S,
+                 sdo_timeout_s: float = DEFAULT_SDO_TIMEOUT_S,
+                 status_wait_s: float = DEFAULT_STATUS_WAIT_S, on_emergency=None):
+        self.node_id = _check_int("node_id", node_id, 1, 127)
+        self.own_node_id = _check_int("own_node_id", own_node_id, 1, 127)
+        if self.own_node_id == self.node_id:
+            raise ValueError(f"own_node_id: must differ from the pump's node id {node_id}")
+        self.heartbeat_period_syncs = _check_int("heartbeat_period_syncs", heartbeat_period_syncs, 1, 240)
+        self.consumer_timeout_ms = _check_int("consumer_timeout_ms", consumer_timeout_ms, 0, 0xFFFF)
+        if pump_timeout_syncs is not None:
+            _check_int("pump_timeout_syncs", pump_timeout_syncs, 1, 10_000)
+        self._pump_timeout_syncs = pump_timeout_syncs
+        self.auto_reinitialise = bool(auto_reinitialise)
+        self.bootup_wait_s = bootup_wait_s
+        self.status_wait_s = status_wait_s
+        self.on_emergency = on_emergency
+        self.info: PumpInfo | None = None
+        self.heartbeat_enabled = True      # tests/fault injection: False stops our heartbeat
+        self.reinitialisations = 0
+        self.stats = {"syncs": 0, "syncs_skipped": 0, "tpdo_malformed": 0, "time_malformed": 0, "heartbeats_tx": 0, "rpdo_tx": 0, "bootups_seen": 0}
+
+        self._lock = threading.Condition()
+        self._syncs: queue.SimpleQueue = queue.SimpleQueue()
+        self._sync_count = -1               # count of the latest SYNC seen (first SYNC = 0)
+        self._last_heartbeat_sent_sync: int | None = None
+        self._pump_heartbeat_sync: int | None = None
+        self._pump_state: int | None = None
+        self._ready = False
+        self._rebooted = False
+        self._seen_pump = threading.Event()
+        self._tpdo: dict[int, tuple[int, dict]] = {}   # TPDO number -> (sync, {index: raw})
+        self._emergencies: list[PumpEmergency] = []
+        self._time_unix_s: float | None = None
+        self._time_sync: int | None = None
+        self._prev_word = 0
+        self._pulses = pp.Command(0)
+        self._setpoint_raw = 0
+
+        self.network = canopen.Network()
+        self.network.NOTIFIER_CYCLE = 0.1   # close() returns within 0.1 s
+        self.network.bus = open_can(can_config)
+        self.node = canopen.RemoteNode(self.node_id, str(eds_path))
+        self.node.sdo.RESPONSE_TIMEOUT = sdo_timeout_s
+        self.network.add_node(self.node)
+        self.node.nmt.add_heartbeat_callback(self._on_pump_heartbeat)
+        self.node.emcy.add_callback(self._on_emcy)
+        self.network.subscribe(pp.SYNC_COB_ID, self._on_sync)
+        self.network.subscribe(pp.TIME_COB_ID, self._on_time)
+        # PDO layouts from the EDS (static mappings: no SDO needed)
+        self.node.tpdo.read(from_od=True)
+        self.node.rpdo.read(from_od=True)
+        for number, pdo in self.node.tpdo.map.items():
+            pdo.add_callback(lambda pdo, number=number: self._on_tpdo(number, pdo))
+        self._rpdo = self.node.rpdo[1]
+        self.network.connect()              # the Notifier, on the bus opened above
+
+    # ----- bring-up ------------------------------------------------------------------
+    def connect(self) -> PumpInfo:
+        """Find the pump, read its configuration, arm its consumer heartbeat, start it."""
+        if not self._seen_pump.wait(self.bootup_wait_s):
+            # The rig produces heartbeats in simulation time, and in lockstep its
+            # clock waits for a controller: a silent pump may still answer SDO.
+            log.info("no boot-up or heartbeat from node %d within %.1f s; trying SDO",
+                     self.node_id, self.bootup_wait_s)
+        self._configure()
+        return self.info
+
+    def reinitialise(self) -> PumpInfo:
+        """After a pump reboot: redo the SDO configuration and NMT start."""
+        self._configure()
+        self.reinitialisations += 1
+        return self.info
+
+    def _configure(self) -> None:
+        sdo = self.node.sdo
+        try:
+            info = PumpInfo(
+                vendor_id=sdo[pp.VENDOR_ID.index][pp.VENDOR_ID.subindex].raw,
+                product_code=sdo[pp.PRODUCT_CODE.index][pp.PRODUCT_CODE.subindex].raw,
+                revision=sdo[pp.REVISION_NUMBER.index][pp.REVISION_NUMBER.subindex].raw,
+                serial_number=sdo[pp.SERIAL_NUMBER.index][pp.SERIAL_NUMBER.subindex].raw,
+                device_name=sdo[pp.DEVICE_NAME.index].raw,
+                concentration_mg_ml=pp.wire_to_concentration_mg_ml(sdo[pp.CONCENTRATION.index].raw),
+                syringe_ml=sdo[pp.SYRINGE_SIZE.index].raw,
+                rate_min_ml_h=pp.wire_to_rate_ml_h(sdo[pp.RATE_MIN.index].raw),
+                rate_max_ml_h=pp.wire_to_rate_ml_h(sdo[pp.RATE_MAX.index].raw),
+                producer_heartbeat_ms=sdo[pp.PRODUCER_HEARTBEAT_MS.index].raw,
+                alarm_flags=sdo[pp.ALARM_FLAGS.index].raw)
+            if info.concentration_mg_ml <= 0:
+                raise PumpNotResponding(f"pump node {self.node_id} reports concentration 0")
+            sdo[pp.CONSUMER_HEARTBEAT_1.index][1].raw = (self.own_node_id << 16) | self.consumer_timeout_ms
+        except (SdoCommunicationError, SdoAbortedError, can.CanError) as error:
+            raise PumpNotResponding(f"pump node {self.node_id} did not complete its configuration "
+                                    f"over SDO: {error}") from error
+        with self._lock:
+            self.info = info
+            self._prev_word = 0          # the pump's previous word is 0 after boot-up
+            self._tpdo.clear()           # status from before a reboot is no longer true
+            self._rebooted = False
+            self._ready = True
+        self.node.nmt.state = "OPERATIONAL"
+        self._send_heartbeat()           # the pump's monitoring starts with our first one
+        # Confirm: the pump handles frames in order, so this SDO answer comes
+        # after it processed the NMT start (its heartbeat would wait for a SYNC).
+        try:
+            status_word = sdo[pp.STATUS_WORD.index].raw
+        except (SdoCommunicationError, SdoAbortedError, can.CanError) as error:
+            raise PumpNotResponding(f"pump node {self.node_id} did not answer after NMT start: "
+                                    f"{error}") from error
+        if not status_word & pp.Status.REMOTE_OK:
+            raise PumpNotResponding(f"pump node {self.node_id} is not OPERATIONAL after NMT start "
+                                    f"(status word 0x{status_word:04X})")
+
+    # ----- bus time ------------------------------------------------------------------
+    @property
+    def sync_count(self) -> int:
+        """The count of the latest SYNC seen (bus time in ticks); -1 before the first."""
+        return self._sync_count
+
+    def wait_sync(self, timeout_s: float) -> int | None:
+        """Wait for the next SYNC; return its count, or None after timeout_s (wall clock).
+
+        If the loop fell behind, the newest SYNC is returned (the others are
+        counted in stats["syncs_skipped"]). Before returning, our heartbeat is
+        sent when due, and the TPDOs of that SYNC are awaited briefly so that
+        `status` is this cycle's.
+        """
+        try:
+            sync = self._syncs.get(timeout=timeout_s)
+        except queue.Empty:
+            return None
+        while True:
+            try:
+                sync = self._syncs.get_nowait()
+                self.stats["syncs_skipped"] += 1
+            except queue.Empty:
+                break
+        if self._ready and self.heartbeat_enabled and (
+                self._last_heartbeat_sent_sync is None
+                or sync - self._last_heartbeat_sent_sync >= self.heartbeat_period_syncs):
+            self._send_heartbeat(sync)
+        if self._rebooted and self.auto_reinitialise:
+            try:
+                self.reinitialise()
+            except PumpNotResponding as error:
+                log.warning("re-initialising the pump failed (will retry): %s", error)
+        if self._pump_state == pp.NMT_OPERATIONAL:
+            self.wait_status(sync, self.status_wait_s)
+        return sync
+
+    def bus_time_unix_s(self, sync: int | None = None) -> float | None:
+        """Bus time of a SYNC from the last TIME frame (TIME precedes its tick's SYNC)."""
+        sync = self._sync_count if sync is None else sync
+        if self._time_unix_s is None:
+            return None
+        return self._time_unix_s + (sync - self._time_sync) * SYNC_PERIOD_S
+
+    # ----- commands ------------------------------------------------------------------
+    def command_rate(self, rate_mg_min: float) -> float:
+        """Send one RPDO1: the setpoint for rate_mg_min, START edge if needed. Returns ml/h sent."""
+        info = self._require_ready()
+        if not (isinstance(rate_mg_min, (int, float)) and math.isfinite(rate_mg_min) and rate_mg_min >= 0):
+            raise ValueError(f"rate_mg_min: must be a finite number >= 0, got {rate_mg_min!r}")
+        raw = pp.rate_ml_h_to_wire(info.mg_min_to_ml_h(rate_mg_min))
+        word = 0
+        status = self.status
+        if status is None or not status.infusing:
+            blocked = status is not None and (status.alarm_flags or 0) & _STOPPING_FLAGS
+            if not blocked and not self._prev_word & pp.Command.START:
+                word |= pp.Command.START     # an edge: the previous word had START low
+        self._send_rpdo(word, raw)
+        return pp.wire_to_rate_ml_h(raw)
+
+    def command_stop(self) -> None:
+        """Send one RPDO1 holding STOP (the setpoint is left as it was)."""
+        self._require_ready()
+        self._send_rpdo(int(pp.Command.STOP), self._setpoint_raw)
+
+    def acknowledge_alarms(self) -> None:
+        """ACK_ALARMS goes (as an edge) into the next command_rate/command_stop RPDO."""
+        self._pulses |= pp.Command.ACK_ALARMS
+
+    def clear_volume(self) -> None:
+        """CLEAR_VOLUME goes (as an edge) into the next RPDO."""
+        self._pulses |= pp.Command.CLEAR_VOLUME
+
+    def _send_rpdo(self, word: int, setpoint_raw: int) -> None:
+        for bit in (pp.Command.ACK_ALARMS, pp.Command.CLEAR_VOLUME):
+            if self._pulses & bit and not self._prev_word & bit:
+                word |= bit
+                self._pulses &= ~bit
+        self._rpdo[pp.COMMAND_WORD.index].raw = word
+        self._rpdo[pp.RATE_SETPOINT.index].raw = setpoint_raw
+        self._rpdo.transmit()
+        self._prev_word = word
+        self._setpoint_raw = setpoint_raw
+        self.stats["rpdo_tx"] += 1
+
+    def _require_ready(self) -> PumpInfo:
+        if not self._ready or self.info is None:
+            raise RuntimeError("the pump client is not connected: call connect() first")
+        return self.info
+
+    # ----- what the pump said -------------------------------------------------------
+    @property
+    def status(self) -> PumpCanStatus | None:
+        """The latest TPDO values (None before the first TPDO1)."""
+        with self._lock:
+            first = self._tpdo.get(1)
+            if first is None:
+                return None
+            sync, v1 = first
+            v2 = self._tpdo.get(2, (None, {}))[1]
+            v3 = self._tpdo.get(3, (None, {}))[1]
+        rate_ml_h = pp.wire_to_rate_ml_h(v1[pp.ACTUAL_RATE.index])
+        conc = self.info.concentration_mg_ml if self.info else math.nan
+        def scaled(values, entry, convert):
+            return convert(values[entry.index]) if entry.index in values else None
+        return PumpCanStatus(
+            sync=sync, status_word=v1[pp.STATUS_WORD.index], rate_actual_ml_h=rate_ml_h,
+            rate_actual_mg_min=rate_ml_h * conc / 60.0,
+            infused_ml=scaled(v2, pp.INFUSED_VOLUME, pp.wire_to_volume_ml),
+            remaining_ml=scaled(v2, pp.REMAINING_VOLUME, pp.wire_to_volume_ml),
+            pressure_mmhg=v3.get(pp.LINE_PRESSURE.index), alarm_flags=v3.get(pp.ALARM_FLAGS.index),
+            error_register=v3.get(pp.ERROR_REGISTER.index))
+
+    def wait_status(self, sync: int, timeout_s: float) -> PumpCanStatus | None:
+        """Wait until TPDO1-3 sent after SYNC `sync` have arrived; the status or None."""
+        deadline = time.monotonic() + timeout_s
+        with self._lock:
+            while not all(self._tpdo.get(n, (-1,))[0] >= sync for n in (1, 2, 3)):
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return None
+                self._lock.wait(left)
+        return self.status
+
+    def emergencies(self) -> list[PumpEmergency]:
+        """EMCYs received since the last call (and clears the list)."""
+        with self._lock:
+            got, self._emergencies = self._emergencies, []
+        return got
+
+    @property
+    def pump_timeout_syncs(self) -> int:
+        if self._pump_timeout_syncs is not None:
+            return self._pump_timeout_syncs
+        period_ms = self.info.producer_heartbeat_ms if self.info else 1000
+        period_syncs = max(1, math.ceil(period_ms / (SYNC_PERIOD_S * 1000))) if period_ms else 1
+        return 2 * period_syncs + 1
+
+    @property
+    def last_heartbeat_sent_sync(self) -> int | None:
+        """The SYNC count at which we last sent our own heartbeat."""
+        return self._last_heartbeat_sent_sync
+
+    @property
+    def last_pump_heartbeat_sync(self) -> int | None:
+        """The SYNC count at which the pump's last heartbeat (or boot-up) arrived."""
+        return self._pump_heartbeat_sync
+
+    def pump_alive(self, now_sync: int | None = None) -> bool:
+        """False once the pump has been silent for more than pump_timeout_syncs SYNCs."""
+        now = self._sync_count if now_sync is None else now_sync
+        last = self._pump_heartbeat_sync
+        return last is not None and now - last <= self.pump_timeout_syncs
+
+    @property
+    def pump_rebooted(self) -> bool:
+        """The pump booted again since we configured it: reinitialise() is needed."""
+        return self._rebooted
+
+    @property
+    def pump_nmt_state(self) -> int | None:
+        return self._pump_state
+
+    # ----- notifier-thread callbacks (never SDO here) ----------------------------------
+    def _on_sync(self, can_id, data, timestamp) -> None:
+        # DLC 0 by the profile; a counter byte, if any, is ignored
+        with self._lock:
+            self._sync_count += 1
+            sync = self._sync_count
+        self.stats["syncs"] += 1
+        self._syncs.put(sync)
+
+    def _on_time(self, can_id, data, timestamp) -> None:
+        t_unix_s = pp.decode_time_of_day(bytes(data))
+        if t_unix_s is None:
+            self.stats["time_malformed"] += 1
+            return
+        self._time_unix_s = t_unix_s
+        self._time_sync = self._sync_count + 1     # TIME is sent just before its tick's SYNC
+
+    def _on_pump_heartbeat(self, state: int) -> None:
+        with self._lock:
+            self._pump_heartbeat_sync = self._sync_count
+            previous, self._pump_state = self._pump_state, state
+            if self._ready and (state == pp.NMT_BOOTUP or (
+                    state == pp.NMT_PRE_OPERATIONAL and previous == pp.NMT_OPERATIONAL)):
+                if not self._rebooted:
+                    log.warning("pump node %d rebooted (state 0x%02X)", self.node_id, state)
+                self._rebooted = True
+        if state == pp.NMT_BOOTUP:
+            self.stats["bootups_seen"] += 1
+        self._seen_pump.set()
+
+    def _on_tpdo(self, number: int, pdo) -> None:
+        if len(pdo.data) * 8 < pdo.length:
+            self.stats["tpdo_malformed"] += 1
+            return
+        values = {var.index: var.raw for var in pdo.map}
+        with self._lock:
+            self._tpdo[number] = (self._sync_count, values)
+            self._lock.notify_all()
+
+    def _on_emcy(self, entry) -> None:
+        emergency = PumpEmergency(self._sync_count, entry.code, entry.register,
+                                  pp.alarms_from_emcy_data(entry.data))
+        with self._lock:
+            self._emergencies.append(emergency)
+        if self.on_emergency is not None:
+            try:
+                self.on_emergency(emergency)
+            except Exception:   # a consumer's bug must not stop the notifier
+                log.exception("on_emergency callback")
+
+    def _send_heartbeat(self, sync: int | None = None) -> None:
+        self.network.send_message(pp.HEARTBEAT_COB_BASE + self.own_node_id, bytes([pp.NMT_OPERATIONAL]))
+        self._last_heartbeat_sent_sync = self._sync_count if sync is None else sync
+        self.stats["heartbeats_tx"] += 1
+
+    def close(self) -> None:
+        """Stop the notifier and shut the bus; idempotent."""
+        self._ready = False
+        if self.network.bus is not None:
+            try:
+                self.network.disconnect()
+            except Exception:   # closing goes on
+                log.exception("closing the CAN network")

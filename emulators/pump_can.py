@@ -1,0 +1,666 @@
+"""The syringe pump's CANopen face: a LocalNode from the profile's EDS on the rig's bus.
+
+The object dictionary is protocol/pump.eds, the behaviour protocol/spec/canopen-pump.md.
+The face sits on the shared pump model (emulators/pump_model.py) and runs in
+the rig's single loop: no Notifier, no thread, no sleep, and nothing from
+canopen that runs on the wall clock. The rig calls, per tick (emulators/rig.py):
+
+    face.service(t_s)        # whenever input may be there: drain bus.recv(0), dispatch
+    face.on_sync(t_s)        # right after the rig sent SYNC: EMCY changes, TPDOs, heartbeat
+    face.apply_pending(t_s)  # after the window: the cycle's RPDO goes to the pump model
+
+canopen's LocalNode gives the SDO server and the data store; NMT, heartbeat
+(producer and consumer), PDOs and EMCY are done here in simulation time.
+Reads of manufacturer objects return the pump's live values (read callback);
+writes are checked against the EDS limits and the spec's rules (LocalNode
+does not) and refused with the spec's abort codes, never clamped.
+
+Mapping onto the pump model (see the spec's "Emulator notes"):
+- alarm flags are the model's latched alarms (`pump.alarms`), by name, plus
+  SETPOINT_REFUSED kept by this face; the model's generic FAULT (its one fault
+  hook) is reported as AIR_IN_LINE, the profile's stopping, latched,
+  fault-injector alarm;
+- configuration objects (0x2000-0x2007) write the model's configuration; the
+  model has no reconfiguration call, so `_set_pump_config` replaces its
+  (frozen, validated) config, which it reads live.
+"""
+from __future__ import annotations
+
+import dataclasses
+import logging
+import struct
+from decimal import Decimal
+
+import can
+import canopen
+from canopen.sdo import SdoAbortedError
+
+from emulators.faces import NullLink
+from emulators.pump_model import PumpRefusal, RefusalCode, SyringePump
+from protocol import pump_profile as pp
+
+log = logging.getLogger("hil.pump_can")
+
+MAX_FRAMES_PER_SERVICE = 10_000   # keeps one service() call bounded under a flood
+_EPS_S = 1e-9
+_HOST_LOSS = {pp.HOST_LOSS_STOP: "stop", pp.HOST_LOSS_KEEP_RATE: "keep"}
+_CONFIG_INDICES = range(0x2000, 0x2008)
+_TRANSMISSION_TYPES = {(pp.RPDO1_COMM, 2)} | {(comm, 2) for comm in pp.TPDO_COMM}
+_COB_ID_OBJECTS = {(pp.RPDO1_COMM, 1)} | {(comm, 1) for comm in pp.TPDO_COMM}
+
+
+def bus_fds(bus: can.BusABC) -> list[int]:
+    """The file descriptor(s) to wait on for the bus's input; [] means: poll."""
+    try:
+        return [bus.fileno()]          # socketcan and others
+    except (NotImplementedError, AttributeError, OSError, ValueError):
+        pass
+    # python-can's socketcand client has no fileno(); its TCP socket is a
+    # name-mangled private attribute. A hack in one place: if python-can renames
+    # it, the rig simply polls the face (it services the CAN face on every pass).
+    sock = getattr(bus, "_SocketCanDaemonBus__socket", None)
+    try:
+        return [sock.fileno()] if sock is not None else []
+    except OSError:
+        return []
+
+
+def _set_pump_config(pump: SyringePump, **changes) -> None:
+    """Change the pump model's configuration (raises ValueError naming the field).
+
+    The model reads these fields from `pump.config` when it uses them, so
+    replacing the frozen config (validated by PumpConfig) is how an SDO
+    configuration write takes effect.
+    """
+    pump.config = dataclasses.replace(pump.config, **changes)
+
+
+class _PumpNode(canopen.LocalNode):
+    """canopen's LocalNode without its NMT slave: the face does NMT and heartbeat itself.
+
+    LocalNode registers NmtSlave.on_write for 0x1017, which starts a wall-clock
+    heartbeat thread, and subscribes NmtSlave.on_command to 0x000 (which raises
+    on a short frame). Both are removed here.
+    """
+
+    def __init__(self, node_id: int, od):
+        super().__init__(node_id, od)
+        self._write_callbacks.remove(self.nmt.on_write)
+
+    def associate_network(self, network) -> None:
+        super().associate_network(network)
+        network.unsubscribe(pp.NMT_COB_ID, self.nmt.on_command)
+
+
+class _Layout:
+    """A static PDO mapping read from the object dictionary (the EDS)."""
+
+    def __init__(self, od, mapping_index: int):
+        record = od[mapping_index]
+        self.variables = []
+        for sub in range(1, record[0].default + 1):
+            entry = record[sub].default
+            index, subindex, bits = entry >> 16, (entry >> 8) & 0xFF, entry & 0xFF
+            obj = od[index]
+            var = obj if isinstance(obj, canopen.objectdictionary.ODVariable) else obj[subindex]
+            if len(var) != bits:
+                raise ValueError(f"EDS mapping 0x{mapping_index:04X}:{sub} maps {bits} bits of a "
+                                 f"{len(var)}-bit object")
+            self.variables.append(var)
+        self.size_bytes = sum(len(v) for v in self.variables) // 8
+
+    def encode(self, value_of) -> bytes:
+        return b"".join(v.encode_raw(value_of(v.index, v.subindex)) for v in self.variables)
+
+    def decode(self, data: bytes) -> dict | None:
+        """{(index, sub): raw} from the first size_bytes; None if the frame is too short."""
+        if len(data) < self.size_bytes:
+            return None
+        values, offset = {}, 0
+        for v in self.variables:
+            n = len(v) // 8
+            values[(v.index, v.subindex)] = v.decode_raw(bytes(data[offset:offset + n]))
+            offset += n
+        return values
+
+
+def _bits(flags: int):
+    bit = 1
+    while bit <= flags:
+        if flags & bit:
+            yield bit
+        bit <<= 1
+
+
+class CanopenPumpFace:
+    """The pump as a CANopen node (NMT slave) on `bus`; see the module docstring."""
+
+    def __init__(self, bus: can.BusABC, pump: SyringePump, node_id: int = pp.DEFAULT_NODE_ID,
+                 link=None, serial_number: int = 0, t_s: float = 0.0):
+        if isinstance(node_id, bool) or not isinstance(node_id, int) or not 1 <= node_id <= 127:
+            raise ValueError(f"node_id: must be an integer 1..127, got {node_id!r}")
+        if isinstance(serial_number, bool) or not isinstance(serial_number, int) \
+                or not 0 <= serial_number <= 0xFFFFFFFF:
+            raise ValueError(f"serial_number: must be an integer 0..0xFFFFFFFF, got {serial_number!r}")
+        self.bus = bus
+        self.pump = pump
+        self.node_id = node_id
+        self.link = link if link is not None else NullLink()
+        self.serial_number = serial_number
+        self.od = pp.load_od(node_id)
+        self.network = canopen.Network(bus)     # no connect(): no Notifier thread
+        self.node = _PumpNode(node_id, self.od)
+        self.network.add_node(self.node)
+        self.node.add_read_callback(self._on_read)
+        self.node.add_write_callback(self._on_write)
+        self.network.subscribe(pp.NMT_COB_ID, self._on_nmt)
+        self.network.subscribe(pp.SYNC_COB_ID, self._on_sync_frame)
+        self.network.subscribe(pp.TIME_COB_ID, self._on_time_frame)
+        self._rpdo_layout = _Layout(self.od, pp.RPDO1_MAPPING)
+        self._tpdo_layouts = [_Layout(self.od, index) for index in pp.TPDO_MAPPING]
+        self._boot_config = pump.config
+        self._boot_occlusion_mmhg = pump.occlusion_threshold_mmhg
+        self.stats = {key: 0 for key in (
+            "frames", "sdo_requests", "nmt", "rpdo", "rpdo_short", "rpdo_ignored",
+            "heartbeats_rx", "sync_rx", "time_rx", "malformed", "ignored", "errors", "bus_errors",
+            "emcy_tx", "tpdo_tx", "heartbeats_tx", "boots", "setpoints_refused", "starts_refused")}
+        self.state = pp.NMT_PRE_OPERATIONAL
+        self._now_s = t_s
+        self._closed = False
+        self._powered = pump.powered
+        self._subscribed: dict[str, int] = {}
+        self._history: list[int] = []
+        self._boot(t_s)
+
+    # ----- the rig's calls -------------------------------------------------------------
+    def fds(self) -> list[int]:
+        return bus_fds(self.bus)
+
+    def service(self, t_s: float) -> None:
+        """Handle every frame available now (bus.recv(timeout=0) until None)."""
+        self._now_s = t_s
+        live = self._alive(t_s)
+        for _ in range(MAX_FRAMES_PER_SERVICE):
+            try:
+                msg = self.bus.recv(timeout=0)
+            except (can.CanError, OSError) as error:
+                self.stats["bus_errors"] += 1
+                if self.stats["bus_errors"] in (1, 100):
+                    log.warning("CAN receive failed: %s", error)
+                return
+            if msg is None:
+                return
+            self.stats["frames"] += 1
+            if live and not self._closed:
+                self._dispatch(msg)
+
+    def on_sync(self, t_s: float) -> None:
+        """SYNC was just sent for t_s: EMCY for alarm changes, TPDOs (status at t_s), heartbeat."""
+        self._now_s = t_s
+        if self._closed or not self._alive(t_s):
+            return
+        self._sync_count += 1
+        if self.state != pp.NMT_STOPPED:
+            self._send_alarm_changes()
+        if self.state == pp.NMT_OPERATIONAL:
+            for number, layout in enumerate(self._tpdo_layouts):
+                comm = pp.TPDO_COMM[number]
+                cob_id, every = self._od_raw(comm, 1), self._od_raw(comm, 2)
+                if cob_id & 0x80000000 or not 1 <= every <= 240 or self._sync_count % every:
+                    continue
+                self._send(cob_id & 0x7FF, layout.encode(self._live))
+                self.stats["tpdo_tx"] += 1
+        period_ms = self._od_raw(pp.PRODUCER_HEARTBEAT_MS.index, 0)
+        if period_ms and (self._next_heartbeat_s is None or t_s >= self._next_heartbeat_s - _EPS_S):
+            self._send(pp.HEARTBEAT_COB_BASE + self.node_id, bytes([self.state]))
+            self.stats["heartbeats_tx"] += 1
+            period_s = period_ms / 1000
+            base = t_s if self._next_heartbeat_s is None else self._next_heartbeat_s
+            self._next_heartbeat_s = base + period_s
+            if self._next_heartbeat_s <= t_s + _EPS_S:    # fell behind: restart the phase
+                self._next_heartbeat_s = t_s + period_s
+
+    publish = on_sync   # the Face protocol's name for the tick boundary
+
+    def apply_pending(self, t_s: float) -> None:
+        """The RPDO received in this cycle: command-word edges, then the setpoint."""
+        self._now_s = t_s
+        pending, self._pending = self._pending, None
+        if pending is None or self._closed or not self._alive(t_s) or self.state != pp.NMT_OPERATIONAL:
+            return
+        word, setpoint_raw = pending
+        self._apply_command_word(word)
+        self._apply_setpoint(setpoint_raw)
+
+    def close(self) -> None:
+        """Stop answering; the bus belongs to the rig, which shuts it down."""
+        self._closed = True
+
+    # ----- fault injection -------------------------------------------------------------
+    def power_loss(self) -> None:
+        """The pump loses power: it stops and the node goes silent."""
+        if self.pump.powered:
+            self.pump.power_loss()
+        self._alive(self._now_s)
+
+    def power_on(self, t_s: float) -> None:
+        """Power comes back: boot-up, PRE-OPERATIONAL, alarms reported again by EMCY."""
+        self.pump.power_on()
+        self._now_s = t_s
+        self._alive(t_s)
+
+    @property
+    def alarm_flags(self) -> int:
+        """0x2115 now: the model's latched alarms as profile bits, plus SETPOINT_REFUSED."""
+        flags = pp.Alarm.SETPOINT_REFUSED if self._setpoint_refused else 0
+        for alarm in self.pump.alarms:
+            flags |= self._alarm_bit(alarm)
+        return int(flags)
+
+    @staticmethod
+    def _alarm_bit(alarm) -> int:
+        bit = pp.Alarm.__members__.get(alarm.name)
+        if bit is None and alarm.name == "FAULT":
+            bit = pp.Alarm.AIR_IN_LINE
+        return int(bit or 0)
+
+    # ----- boot, power, NMT ------------------------------------------------------------
+    def _alive(self, t_s: float) -> bool:
+        """Follow the model's power: silent while off, boot-up when it comes back."""
+        if not self.pump.powered:
+            if self._powered:
+                self._powered = False
+                self._pending = None
+                self.link.event("can_node_silent", reason="power_loss")
+            return False
+        if not self._powered:
+            self._powered = True
+            self._restore_configuration()
+            self.node.data_store.clear()
+            self._history.clear()
+            self._boot(t_s)
+        return True
+
+    def _boot(self, t_s: float) -> None:
+        """Boot-up message, PRE-OPERATIONAL, process state of a fresh node."""
+        self.state = pp.NMT_PRE_OPERATIONAL
+        self._prev_word = 0
+        self._pending = None
+        self._command_refused = False
+        self._setpoint_refused = False
+        self._last_setpoint = None        # (raw as received, rate_set_ml_h it gave)
+        self._reported_flags = 0          # EMCY baseline: every present alarm is reported again
+        self._sync_count = 0
+        self._next_heartbeat_s = None     # first heartbeat at the next SYNC
+        self._monitoring = False          # consumer heartbeat: starts with the first one received
+        self._resubscribe()
+        self.stats["boots"] += 1
+        if self.pump.powered:
+            self._send(pp.HEARTBEAT_COB_BASE + self.node_id, bytes([pp.NMT_BOOTUP]))
+        self.link.event("can_boot_up", node_id=self.node_id)
+
+    def _restore_configuration(self) -> None:
+        """Configuration objects back to their power-on values (the pump's configuration)."""
+        if self.pump.config != self._boot_config:
+            self.pump.config = self._boot_config
+        if self.pump.occlusion_threshold_mmhg != self._boot_occlusion_mmhg:
+            self._model(self.pump.set_occlusion_threshold_mmhg, self._boot_occlusion_mmhg)
+
+    def _on_nmt(self, can_id, data, timestamp) -> None:
+        if len(data) < 2:
+            self.stats["malformed"] += 1
+            return
+        command, target = data[0], data[1]
+        if target not in (0, self.node_id):
+            return
+        self.stats["nmt"] += 1
+        if command == 0x01:
+            self._enter(pp.NMT_OPERATIONAL)
+        elif command == 0x02:
+            self._enter(pp.NMT_STOPPED)
+        elif command == 0x80:
+            self._enter(pp.NMT_PRE_OPERATIONAL)
+        elif command in (0x81, 0x82):
+            self._reset(node=command == 0x81)
+        else:
+            self.stats["malformed"] += 1
+
+    def _enter(self, state: int) -> None:
+        old = self.state
+        if state == old:
+            return
+        if old == pp.NMT_OPERATIONAL:
+            self._leave_operational()
+        self.state = state
+        if state == pp.NMT_STOPPED:
+            self._stop_monitoring()
+        self.link.event("can_nmt_state", state=state)
+        if state == pp.NMT_OPERATIONAL:
+            self.link.host_took_control()
+
+    def _leave_operational(self) -> None:
+        """A deliberate NMT change is not a comms loss: stop without an alarm."""
+        self._pending = None
+        if self.pump.running:
+            self._model(self.pump.stop)
+
+    def _reset(self, node: bool) -> None:
+        if self.state == pp.NMT_OPERATIONAL or self.pump.running:
+            self._leave_operational()
+        self._stop_monitoring()
+        if node:      # reset node: configuration too, and the error history
+            self._restore_configuration()
+            self.node.data_store.clear()
+            self._history.clear()
+        else:         # reset communication: 0x1000-0x1FFF only
+            for index in [i for i in self.node.data_store if 0x1000 <= i <= 0x1FFF]:
+                del self.node.data_store[index]
+        self._boot(self._now_s)
+
+    def _stop_monitoring(self) -> None:
+        self._monitoring = False
+        if self.pump.powered and self.pump.watchdog_armed:
+            self._model(self.pump.disarm_watchdog)
+
+    # ----- frames ---------------------------------------------------------------------
+    def _dispatch(self, msg: can.Message) -> None:
+        if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
+            self.stats["ignored"] += 1
+            return
+        can_id = msg.arbitration_id
+        if can_id == self.node.sdo.rx_cobid:
+            if self.state == pp.NMT_STOPPED:     # no SDO in STOPPED
+                self.stats["ignored"] += 1
+                return
+            self.stats["sdo_requests"] += 1
+        if can_id not in self.network.subscribers:
+            self.stats["ignored"] += 1
+            return
+        try:
+            self.network.notify(can_id, msg.data, msg.timestamp)
+        except Exception:   # wire input never raises out of the face
+            self.stats["errors"] += 1
+            log.exception("handling CAN frame 0x%03X %s", can_id, bytes(msg.data).hex())
+
+    def _resubscribe(self) -> None:
+        """(Re)subscribe the RPDO and the watched heartbeat at their current COB-IDs."""
+        handlers = {"rpdo": self._on_rpdo, "heartbeat": self._on_consumer_heartbeat}
+        for key, can_id in self._subscribed.items():
+            if self.network.subscribers.get(can_id):
+                self.network.unsubscribe(can_id, handlers[key])
+        self._subscribed = {}
+        rpdo_cob = self._od_raw(pp.RPDO1_COMM, 1)
+        if not rpdo_cob & 0x80000000:
+            self._subscribed["rpdo"] = rpdo_cob & 0x7FF
+        entry = self._od_raw(pp.CONSUMER_HEARTBEAT_1.index, 1)
+        watched, time_ms = (entry >> 16) & 0xFF, entry & 0xFFFF
+        if 1 <= watched <= 127 and time_ms:
+            self._subscribed["heartbeat"] = pp.HEARTBEAT_COB_BASE + watched
+        for key, can_id in self._subscribed.items():
+            self.network.subscribe(can_id, handlers[key])
+
+    def _on_sync_frame(self, can_id, data, timestamp) -> None:
+        # The rig produces SYNC on this same bus object and calls on_sync itself
+        # (the hub never echoes a client's own frames); a SYNC from elsewhere is counted.
+        self.stats["sync_rx"] += 1
+
+    def _on_time_frame(self, can_id, data, timestamp) -> None:
+        if pp.decode_time_of_day(bytes(data)) is None:
+            self.stats["malformed"] += 1
+        else:
+            self.stats["time_rx"] += 1
+
+    def _on_consumer_heartbeat(self, can_id, data, timestamp) -> None:
+        if len(data) < 1:
+            self.stats["malformed"] += 1
+            return
+        self.stats["heartbeats_rx"] += 1
+        if self.state == pp.NMT_STOPPED:
+            return
+        entry = self._od_raw(pp.CONSUMER_HEARTBEAT_1.index, 1)
+        time_ms = entry & 0xFFFF
+        if not time_ms:
+            return
+        if not self._monitoring:
+            self._model(self.pump.arm_watchdog, time_ms / 1000, self._now_s)
+            self._monitoring = True
+        self._model(self.pump.host_alive, self._now_s)
+
+    def _on_rpdo(self, can_id, data, timestamp) -> None:
+        if self.state != pp.NMT_OPERATIONAL:
+            self.stats["rpdo_ignored"] += 1
+            return
+        values = self._rpdo_layout.decode(data)
+        if values is None:
+            self.stats["rpdo_short"] += 1
+            self._emcy(pp.EMCY_RPDO_LENGTH, self._reported_flags)
+            if self.stats["rpdo_short"] in (1, 10, 100, 1000):
+                self.link.event("can_rpdo_short", length=len(data), count=self.stats["rpdo_short"])
+            return
+        self.stats["rpdo"] += 1
+        self._pending = (values[(pp.COMMAND_WORD.index, 0)], values[(pp.RATE_SETPOINT.index, 0)])
+        self.link.command_received()
+
+    # ----- the command word and the setpoint -------------------------------------------
+    def _apply_command_word(self, word: int) -> None:
+        edges = pp.rising_edges(self._prev_word, word)
+        self._prev_word = word & 0xFFFF
+        if pp.Command.STOP in edges:
+            self._model(self.pump.stop)
+            self._command_refused = False
+        if pp.Command.ACK_ALARMS in edges:
+            cleared = self._model(self.pump.acknowledge_alarms)
+            if cleared:
+                self.link.event("can_alarms_acknowledged", alarms=sorted(a.name for a in cleared))
+        if pp.Command.CLEAR_VOLUME in edges:
+            self._model(self.pump.clear_volume_infused)
+        if pp.Command.START in edges and pp.Command.STOP not in edges:
+            reason = "not NMT operational" if self.state != pp.NMT_OPERATIONAL else None
+            if reason is None:
+                try:
+                    self.pump.start()
+                except PumpRefusal as refusal:
+                    reason = refusal.message
+            self._command_refused = reason is not None
+            if reason is not None:
+                self.stats["starts_refused"] += 1
+                self.link.event("can_start_refused", reason=reason)
+
+    def _apply_setpoint(self, raw: int) -> int | None:
+        """Give the setpoint to the pump; None if accepted, else the SDO abort code."""
+        pump = self.pump
+        if self._last_setpoint == (raw, pump.rate_set_ml_h):
+            self._setpoint_refused = False     # the same accepted value again: no change
+            return None
+        min_raw = round(pump.config.rate_min_ml_h * pp.RATE_WIRE_PER_ML_H)
+        max_raw = round(pump.rate_limit_ml_h * pp.RATE_WIRE_PER_ML_H)
+        too = pp.ABORT_VALUE_TOO_HIGH if raw > max_raw else pp.ABORT_VALUE_TOO_LOW
+        if not pp.setpoint_acceptable(raw, min_raw, max_raw):
+            code, reason = too, f"outside 0 or [{min_raw}, {max_raw}] x 0.01 ml/h"
+        else:
+            try:
+                accepted = pump.set_rate(Decimal(raw) / pp.RATE_WIRE_PER_ML_H)
+            except PumpRefusal as refusal:
+                code = pp.ABORT_DEVICE_STATE if refusal.code in (
+                    RefusalCode.ALARM_ACTIVE, RefusalCode.POWERED_OFF) else too
+                reason = refusal.message
+            else:
+                self._last_setpoint = (raw, accepted)
+                self._setpoint_refused = False
+                return None
+        self.stats["setpoints_refused"] += 1
+        if not self._setpoint_refused:
+            self.link.event("can_setpoint_refused", setpoint_raw=raw, reason=reason)
+        self._setpoint_refused = True
+        return code
+
+    def _model(self, operation, *args):
+        """A host operation on the model that the protocol does not answer."""
+        try:
+            return operation(*args)
+        except PumpRefusal as refusal:
+            log.info("pump refused %s: %s", getattr(operation, "__name__", operation), refusal.message)
+            return None
+
+    # ----- outputs --------------------------------------------------------------------
+    def _send(self, can_id: int, data: bytes) -> None:
+        try:
+            self.network.send_message(can_id, data)
+        except (can.CanError, OSError) as error:
+            self.stats["bus_errors"] += 1
+            if self.stats["bus_errors"] in (1, 100):
+                log.warning("CAN send failed: %s", error)
+
+    def _emcy(self, code: int, flags: int) -> None:
+        if code != pp.EMCY_ERROR_RESET:
+            self._history.insert(0, code)
+            del self._history[pp.ERROR_HISTORY_DEPTH:]
+        cob_id = self._od_raw(pp.COB_ID_EMCY.index, 0)
+        if cob_id & 0x80000000:
+            return
+        payload = struct.pack("<HB", code, pp.error_register(flags)) + pp.emcy_data(flags)
+        self._send(cob_id & 0x7FF, payload)
+        self.stats["emcy_tx"] += 1
+
+    def _send_alarm_changes(self) -> None:
+        """One EMCY per alarm raised (its code) or cleared (0x0000) since the last report."""
+        now, old = self.alarm_flags, self._reported_flags
+        for bit in _bits(old & ~now):
+            self._reported_flags &= ~bit
+            self._emcy(pp.EMCY_ERROR_RESET, self._reported_flags)
+        for bit in _bits(now & ~old):
+            self._reported_flags |= bit
+            self._emcy(pp.EMCY_CODES.get(pp.Alarm(bit), 0xFF00), self._reported_flags)
+
+    def status_word(self) -> int:
+        pump, flags = self.pump, self.alarm_flags
+        word = pp.Status.INFUSING if pump.running else pp.Status.STOPPED
+        if flags:
+            word |= pp.Status.ALARM_ACTIVE
+        host_lost = self._monitoring and pp.Alarm.COMMS_LOST.name in {a.name for a in pump.active_alarms}
+        if self.state == pp.NMT_OPERATIONAL and not host_lost:
+            word |= pp.Status.REMOTE_OK
+        for alarm, status_bit in pp.ALARM_STATUS_BITS.items():
+            if flags & alarm:
+                word |= status_bit
+        if self._command_refused:
+            word |= pp.Status.COMMAND_REFUSED
+        return int(word)
+
+    # ----- the object dictionary ------------------------------------------------------
+    def _od_raw(self, index: int, subindex: int):
+        """A value as the node holds it (data store, else the EDS default)."""
+        obj = self.od[index]
+        var = obj if isinstance(obj, canopen.objectdictionary.ODVariable) else obj[subindex]
+        return var.decode_raw(self.node.get_data(index, subindex))
+
+    def _live(self, index: int, subindex: int):
+        """The raw value of an object that reflects the pump now; None for stored ones."""
+        pump = self.pump
+        cfg = pump.config
+        if index == pp.ERROR_REGISTER.index:
+            return pp.error_register(self.alarm_flags)
+        if index == pp.ERROR_HISTORY_COUNT.index:
+            if subindex == 0:
+                return len(self._history)
+            return self._history[subindex - 1] if subindex <= len(self._history) else 0
+        if (index, subindex) == (pp.SERIAL_NUMBER.index, pp.SERIAL_NUMBER.subindex):
+            return self.serial_number
+        live = {
+            pp.CONCENTRATION.index: lambda: round(cfg.concentration_mg_ml * pp.CONCENTRATION_WIRE_PER_MG_ML),
+            pp.SYRINGE_SIZE.index: lambda: cfg.syringe_ml,
+            pp.SYRINGE_FILL_VOLUME.index: lambda: round(pump.loaded_ml * pp.VOLUME_WIRE_PER_ML),
+            pp.RATE_MIN.index: lambda: round(cfg.rate_min_ml_h * pp.RATE_WIRE_PER_ML_H),
+            pp.RATE_MAX.index: lambda: round(pump.rate_limit_ml_h * pp.RATE_WIRE_PER_ML_H),
+            pp.NEAR_EMPTY_THRESHOLD.index: lambda: round(cfg.near_empty_ml * pp.VOLUME_WIRE_PER_ML),
+            pp.OCCLUSION_LIMIT.index: lambda: pump.occlusion_threshold_mmhg,
+            pp.HOST_LOSS_ACTION.index: lambda: (pp.HOST_LOSS_KEEP_RATE if cfg.on_host_loss == "keep"
+                                                else pp.HOST_LOSS_STOP),
+            pp.COMMAND_WORD.index: lambda: self._prev_word,
+            pp.RATE_SETPOINT.index: lambda: round(pump.rate_set_ml_h * pp.RATE_WIRE_PER_ML_H),
+            pp.STATUS_WORD.index: self.status_word,
+            pp.ACTUAL_RATE.index: lambda: round(pump.rate_actual_ml_h * pp.RATE_WIRE_PER_ML_H),
+            pp.INFUSED_VOLUME.index: lambda: max(0, round(pump.infused_ml * pp.VOLUME_WIRE_PER_ML)),
+            pp.REMAINING_VOLUME.index: lambda: max(0, round(pump.remaining_ml * pp.VOLUME_WIRE_PER_ML)),
+            pp.LINE_PRESSURE.index: lambda: max(-32768, min(32767, round(pump.pressure_mmhg))),
+            pp.ALARM_FLAGS.index: lambda: self.alarm_flags,
+        }.get(index)
+        return live() if live is not None else None
+
+    def _on_read(self, index, subindex, od, **_):
+        return self._live(index, subindex)
+
+    def _on_write(self, index, subindex, od, data, **_):
+        """Check and apply an SDO write; raise SdoAbortedError to refuse it."""
+        value = od.decode_raw(data)
+        key = (index, subindex)
+        if index == pp.COMMAND_WORD.index:
+            self._apply_command_word(value)       # SDO acts at once
+            return
+        if index == pp.RATE_SETPOINT.index:       # refused as from an RPDO, and aborted
+            code = self._apply_setpoint(value)
+            if code is not None:
+                raise SdoAbortedError(code)
+            return
+        if index in _CONFIG_INDICES and self.pump.running:
+            raise SdoAbortedError(pp.ABORT_DEVICE_STATE)
+        if key in _TRANSMISSION_TYPES:
+            if not (od.min or 0) <= value <= (od.max if od.max is not None else 255):
+                raise SdoAbortedError(pp.ABORT_VALUE_RANGE)
+        elif od.min is not None and value < od.min:
+            raise SdoAbortedError(pp.ABORT_VALUE_TOO_LOW)
+        elif od.max is not None and value > od.max:
+            raise SdoAbortedError(pp.ABORT_VALUE_TOO_HIGH)
+        if index == pp.ERROR_HISTORY_COUNT.index and subindex == 0:
+            if value != 0:
+                raise SdoAbortedError(pp.ABORT_VALUE_RANGE)
+            self._history.clear()
+        elif key in _COB_ID_OBJECTS:
+            if value & 0x3FFFF800:            # 11-bit identifiers only
+                raise SdoAbortedError(pp.ABORT_VALUE_RANGE)
+        elif key == (pp.CONSUMER_HEARTBEAT_1.index, 1):
+            watched = (value >> 16) & 0xFF
+            if value >> 24 or watched > 127 or (watched == 0 and value & 0xFFFF):
+                raise SdoAbortedError(pp.ABORT_VALUE_RANGE)
+        elif index == pp.PRODUCER_HEARTBEAT_MS.index:
+            self._next_heartbeat_s = None
+        elif index in _CONFIG_INDICES:
+            self._write_configuration(index, value)
+        if key in _COB_ID_OBJECTS or key == (pp.CONSUMER_HEARTBEAT_1.index, 1):
+            # LocalNode stores the value after the callbacks: store it first, then follow it
+            self.node.data_store.setdefault(index, {})[subindex] = bytes(data)
+            if key == (pp.CONSUMER_HEARTBEAT_1.index, 1):
+                self._stop_monitoring()        # restarts with the next heartbeat received
+            self._resubscribe()
+
+    def _write_configuration(self, index: int, value: int) -> None:
+        pump, cfg = self.pump, self.pump.config
+        try:
+            if index == pp.CONCENTRATION.index:
+                _set_pump_config(pump, concentration_mg_ml=value / pp.CONCENTRATION_WIRE_PER_MG_ML)
+            elif index == pp.SYRINGE_SIZE.index:
+                if pump.remaining_ml > value:
+                    raise SdoAbortedError(pp.ABORT_PARAMETER_INCOMPATIBLE)
+                _set_pump_config(pump, syringe_ml=value, initial_volume_ml=min(cfg.initial_ml, value))
+            elif index == pp.SYRINGE_FILL_VOLUME.index:
+                if value > cfg.syringe_ml * pp.VOLUME_WIRE_PER_ML:
+                    raise SdoAbortedError(pp.ABORT_PARAMETER_INCOMPATIBLE)
+                pump.load_syringe(value / pp.VOLUME_WIRE_PER_ML)
+            elif index == pp.RATE_MIN.index:
+                if value >= round(pump.rate_limit_ml_h * pp.RATE_WIRE_PER_ML_H):
+                    raise SdoAbortedError(pp.ABORT_MAX_LESS_THAN_MIN)
+                _set_pump_config(pump, rate_min_ml_h=value / pp.RATE_WIRE_PER_ML_H)
+            elif index == pp.RATE_MAX.index:
+                if value <= round(cfg.rate_min_ml_h * pp.RATE_WIRE_PER_ML_H):
+                    raise SdoAbortedError(pp.ABORT_MAX_LESS_THAN_MIN)
+                _set_pump_config(pump, rate_max_ml_h=value / pp.RATE_WIRE_PER_ML_H)
+            elif index == pp.NEAR_EMPTY_THRESHOLD.index:
+                _set_pump_config(pump, near_empty_ml=value / pp.VOLUME_WIRE_PER_ML)
+            elif index == pp.OCCLUSION_LIMIT.index:
+                pump.set_occlusion_threshold_mmhg(value)
+            elif index == pp.HOST_LOSS_ACTION.index:
+                _set_pump_config(pump, on_host_loss=_HOST_LOSS[value])
+        except (ValueError, PumpRefusal) as error:
+            log.info("configuration write 0x%04X = %d refused: %s", index, value, error)
+            raise SdoAbortedError(pp.ABORT_VALUE_RANGE) from None
+        self.link.event("can_configuration", index=f"0x{index:04X}", value=value)
