@@ -27,12 +27,13 @@ class PatientSample:
 class SimulatedPatient:
     def __init__(self, patient: Patient, ts_s: float = 1.0, noise_seed: int | None = None,
                  disturbance: Disturbance | None = None, disturbance_start_s: float = 0.0,
-                 drift_seed: int | None = None, drift_cv: float = 0.10):
+                 drift_seed: int | None = None, drift_cv: float = 0.10,
+                 drift_tau_s: float = 1800.0):
         self.model = PatientModel(patient, ts_s)
         self.noise = BisNoise(noise_seed, ts_s) if noise_seed is not None else None
         self.disturbance = disturbance
         self.disturbance_start_s = disturbance_start_s
-        self.drift = (Ec50Drift(patient.ec50_ug_ml, drift_seed, cv=drift_cv, ts_s=ts_s)
+        self.drift = (Ec50Drift(patient.ec50_ug_ml, drift_seed, cv=drift_cv, tau_s=drift_tau_s, ts_s=ts_s)
                       if drift_seed is not None else None)
         self._sample = self._observe()
 

@@ -20,6 +20,9 @@ COMMAND_MODULES = [
     "tools.cmd_canbus",
     "tools.cmd_decode",
     "tools.cmd_scenarios",
+    "tools.cmd_rig",
+    "tools.cmd_daemons",
+    "tools.cmd_session",
 ]
 
 

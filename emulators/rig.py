@@ -1,0 +1,381 @@
+"""The rig: the patient and the device emulators under one clock.
+
+One process, one thread for the devices (the embedded CAN hub, when no bus
+is configured, runs its own thread). Simulation time advances in ticks of
+Ts = 1 s. The order of a tick (see also ../shared/DESIGN.md, "Time"):
+
+1. the patient's state at t_k feeds the BIS monitor model;
+2. the BIS face publishes its sample for t_k (when due and asked for);
+3. CAN: SYNC (every tick) and TIME (at start and every TIME_PERIOD_TICKS),
+   then the CAN pump face sends its TPDO(s) and heartbeat;
+4. the window: the rig serves every port until the pump has the controller's
+   command for this cycle (CAN: the RPDO answering SYNC; Asena: INF_RATE set
+   after a BIS sample), or the window's wall-clock limit passes (lockstep), or
+   the wall clock reaches the next tick (realtime);
+5. the setpoint received in the window is in force over [t_k, t_k+1);
+6. the pump delivers, the trend row of t_k is written, the patient steps.
+
+In lockstep the first tick waits until a controller has taken the pump (NMT
+operational or Asena remote control), so start-up times never enter the
+record, and the same seed and commands give the same record.
+"""
+from __future__ import annotations
+
+import datetime
+import json
+import logging
+import os
+import selectors
+import signal
+import tempfile
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import can
+
+from emulators.bis_model import BisMonitorModel
+from emulators.disturbance import disturbance as disturbance_profile
+from emulators.patient import Patient
+from emulators.pump_model import PumpConfig, SyringePump
+from emulators.record import EventLog, TrendWriter
+from emulators.simulated_patient import SimulatedPatient
+from protocol import pump_profile
+from protocol.links import open_can
+
+log = logging.getLogger("hil.rig")
+
+SYNC_MESSAGE = can.Message(arbitration_id=pump_profile.SYNC_COB_ID, data=b"", is_extended_id=False)
+# Simulation time 0 is this instant on the bus's TIME (CANopen TIME_OF_DAY).
+SIM_EPOCH = datetime.datetime(2026, 1, 1, 8, 0, 0)
+
+TS_S = 1.0
+TIME_PERIOD_TICKS = 60
+CLOCKS = ("lockstep", "realtime")
+PUMP_FACES = ("can", "serial", "both", "none")
+BIS_MODES = ("binary", "ascii")
+
+
+@dataclass(frozen=True)
+class RigConfig:
+    patient: Patient
+    duration_s: int
+    patient_label: str = ""
+    noise_seed: int | None = None          # None: no measurement noise
+    disturbance: str = "none"              # stimulation profile, from disturbance_start_s
+    disturbance_start_s: float | None = None  # None: no stimulation
+    phases: tuple = ((0.0, "induction"),)  # (start_s, name) for the trend's phase column
+    drift_seed: int | None = None          # None: no EC50 drift
+    drift_cv: float = 0.10
+    drift_tau_s: float = 1800.0
+    pump_face: str = "both"
+    bis_mode: str = "binary"
+    bis_processing: str = "ideal"
+    bis_ascii_period_s: int = 5
+    bis_seed: int = 0
+    clock: str = "lockstep"
+    speed: float = 1.0
+    window_limit_s: float = 2.0
+    can: dict | None = None                # None: embed a loopback hub
+    pump_node_id: int = pump_profile.DEFAULT_NODE_ID
+    pump: PumpConfig = field(default_factory=PumpConfig)
+    run_dir: Path | None = None            # where the port symlinks go
+    record_dir: Path | None = None
+    endpoints_path: Path | None = None
+    wait_for_control: bool = True          # lockstep: the first tick waits for a controller
+    bis_monitor: bool = True               # False: the pump alone (`hil pump`)
+    # With no pump: the rate the patient receives, as (t_s, rate_mg_min) breakpoints.
+    rate_profile: tuple = ((0.0, 0.0),)
+    # A replayed BIS trend (one value a second, None = no value) instead of the patient.
+    replay_bis: tuple | None = None
+
+    def __post_init__(self):
+        def check(name, value, allowed):
+            if value not in allowed:
+                raise ValueError(f"{name} must be one of {', '.join(map(str, allowed))}, got {value!r}")
+        check("clock", self.clock, CLOCKS)
+        check("pump face", self.pump_face, PUMP_FACES)
+        check("BIS mode", self.bis_mode, BIS_MODES)
+        check("BIS ASCII period", self.bis_ascii_period_s, (1, 5))
+        disturbance_profile(self.disturbance)  # raises on an unknown name
+        if not (isinstance(self.duration_s, int) and self.duration_s > 0):
+            raise ValueError(f"duration must be a positive whole number of seconds, got {self.duration_s!r}")
+        if not self.speed > 0:
+            raise ValueError(f"speed must be positive, got {self.speed!r}")
+        if not self.window_limit_s > 0:
+            raise ValueError(f"window limit must be positive, got {self.window_limit_s!r}")
+
+
+def can_time_message(t_s: float) -> can.Message:
+    """CANopen TIME (TIME_OF_DAY: ms after midnight u28, days since 1984-01-01 u16)."""
+    now = SIM_EPOCH + datetime.timedelta(seconds=t_s)
+    midnight = now.replace(hour=0, minute=0, second=0, microsecond=0)
+    ms = int((now - midnight).total_seconds() * 1000)
+    days = (now.date() - datetime.date(1984, 1, 1)).days
+    return can.Message(arbitration_id=pump_profile.TIME_COB_ID, is_extended_id=False,
+                       data=ms.to_bytes(4, "little") + days.to_bytes(2, "little"))
+
+
+def rate_at(profile, t_s: float) -> float:
+    """Piecewise-constant (t_s, rate) breakpoints; 0 before the first one."""
+    rate = 0.0
+    for start_s, value in profile:
+        if start_s > t_s:
+            break
+        rate = value
+    return rate
+
+
+def simulated_patient(config: RigConfig) -> SimulatedPatient:
+    stimulated = config.disturbance_start_s is not None
+    return SimulatedPatient(
+        config.patient, TS_S, noise_seed=config.noise_seed,
+        disturbance=disturbance_profile(config.disturbance) if stimulated else None,
+        disturbance_start_s=config.disturbance_start_s or 0.0, drift_seed=config.drift_seed,
+        drift_cv=config.drift_cv, drift_tau_s=config.drift_tau_s)
+
+
+def phase_at(phases, t_s: float) -> str:
+    name = ""
+    for start_s, phase in phases:
+        if t_s >= start_s:
+            name = phase
+    return name
+
+
+def trend_row(phase: str, sample, reading, pump: SyringePump, rate_mg_min: float) -> dict:
+    """One row of trend.csv: the state at t_s and the rate delivered over [t_s, t_s + Ts)."""
+    concentration = pump.config.concentration_mg_ml
+    return dict(
+        t_s=int(sample.t_s), phase=phase, bis_true=sample.bis_true, bis_measured=reading.bis,
+        sqi_pct=reading.sqi_pct, ce_ug_ml=sample.ce_ug_ml, cp_ug_ml=sample.cp_ug_ml,
+        disturbance_bis=sample.disturbance_bis, rate_cmd_mg_min=pump.rate_set_ml_h * concentration / 60.0,
+        rate_mg_min=rate_mg_min, infused_ml=pump.infused_ml, remaining_ml=pump.remaining_ml,
+        pressure_mmhg=pump.pressure_mmhg, alarms="|".join(sorted(a.name for a in pump.alarms)))
+
+
+class Rig:
+    """Open with `open()`, run with `run()`; `stop()` ends it at the next tick."""
+
+    def __init__(self, config: RigConfig):
+        self.config = config
+        self.t_s = 0.0
+        self.tick = 0
+        self.faces: list = []
+        self.bis_face = None
+        self.can_face = None
+        self.serial_face = None
+        self.hub = None
+        self.bus = None
+        self._stopping = False
+        self._in_control = False
+        self._controlled_by: set[str] = set()   # which faces' hosts took the pump
+        self._command_seen = False
+        self._selector = selectors.DefaultSelector()
+        self.stats = {"windows_timed_out": 0, "ticks": 0}
+        self.record_dir = Path(config.record_dir) if config.record_dir else None
+        if self.record_dir:
+            self.record_dir.mkdir(parents=True, exist_ok=True)
+        self.events = EventLog(self.record_dir / "events.jsonl" if self.record_dir else None)
+        self.trend = TrendWriter(self.record_dir / "trend.csv") if self.record_dir else None
+        self.pump = SyringePump(config.pump)
+        self.patient = simulated_patient(config)
+        self.bis_model = BisMonitorModel(processing=config.bis_processing, seed=config.bis_seed)
+        self.endpoints: dict = {}
+
+    # -- RigLink: what faces tell the rig -------------------------------------------------
+    def command_received(self) -> None:
+        self._command_seen = True
+
+    def host_took_control(self, source: str = "rig") -> None:
+        if source not in self._controlled_by:
+            self._controlled_by.add(source)
+            self.event("host_took_control", source)
+        self._in_control = True
+
+    def event(self, kind: str, source: str = "rig", **fields) -> None:
+        self.events.write(self.t_s, kind, source, **fields)
+
+    def face_link(self, source: str):
+        rig = self
+
+        class Link:
+            def command_received(self):
+                rig.command_received()
+
+            def host_took_control(self):
+                rig.host_took_control(source)
+
+            def event(self, kind, **fields):
+                rig.event(kind, source, **fields)
+        return Link()
+
+    # -- set-up -------------------------------------------------------------------------
+    def open(self) -> dict:
+        """Open every port and bus; write the endpoints file; return the endpoints."""
+        from emulators.bis_monitor import BisMonitorFace
+        from emulators.pty_port import PtyPort
+
+        cfg = self.config
+        run_dir = Path(cfg.run_dir) if cfg.run_dir else Path(tempfile.mkdtemp(prefix="hil-rig-"))
+        run_dir.mkdir(parents=True, exist_ok=True)
+        capture = (lambda name: self.record_dir / f"{name}.bin") if self.record_dir else (lambda name: None)
+        self.endpoints = {"clock": cfg.clock, "speed": cfg.speed}
+        if cfg.bis_monitor:
+            bis_port = PtyPort(run_dir / "bis", capture_path=capture("bis-serial"))
+            self.bis_face = BisMonitorFace(bis_port, self.bis_model, mode=cfg.bis_mode,
+                                           ascii_period_s=cfg.bis_ascii_period_s, link=self.face_link("bis"))
+            self.faces.append(self.bis_face)
+            self.endpoints.update(bis=str(run_dir / "bis"), bis_mode=cfg.bis_mode)
+        if cfg.pump_face != "none":
+            self.endpoints.update(pump_node_id=cfg.pump_node_id, pump_eds=str(pump_profile.EDS_PATH),
+                                  concentration_mg_ml=cfg.pump.concentration_mg_ml)
+        if cfg.pump_face in ("serial", "both"):
+            from emulators.pump_serial import AsenaPumpFace
+            pump_port = PtyPort(run_dir / "pump", capture_path=capture("pump-serial"))
+            self.serial_face = AsenaPumpFace(pump_port, self.pump, link=self.face_link("pump-serial"))
+            self.faces.append(self.serial_face)
+            self.endpoints["pump_serial"] = str(run_dir / "pump")
+        if cfg.pump_face in ("can", "both"):
+            from emulators.pump_can import CanopenPumpFace
+            can_config = cfg.can
+            if can_config is None:
+                from emulators.canbus import CanHub
+                log_path = self.record_dir / "can.log" if self.record_dir else None
+                self.hub = CanHub(log_path=log_path, clock=self._bus_time).start()
+                can_config = dict(self.hub.can_config, tcp_tune=True)
+            self.bus = open_can(can_config)
+            self.can_face = CanopenPumpFace(self.bus, self.pump, node_id=cfg.pump_node_id,
+                                            link=self.face_link("pump-can"))
+            self.faces.append(self.can_face)
+            self.endpoints["can"] = can_config
+        for face in self.faces:
+            for fd in face.fds():
+                self._selector.register(fd, selectors.EVENT_READ, face)
+        if cfg.endpoints_path:
+            path = Path(cfg.endpoints_path)
+            tmp = path.with_suffix(path.suffix + ".tmp")
+            tmp.write_text(json.dumps(self.endpoints, indent=1) + "\n")
+            os.replace(tmp, path)  # readers never see half a file
+        self.event("rig_open", endpoints=self.endpoints)
+        return self.endpoints
+
+    def _bus_time(self) -> float:
+        return self.t_s
+
+    # -- the loop -----------------------------------------------------------------------
+    def stop(self) -> None:
+        self._stopping = True
+
+    def install_signal_handlers(self) -> None:
+        def handler(signum, frame):
+            self.event("signal", signal=signal.Signals(signum).name)
+            self.stop()
+        signal.signal(signal.SIGINT, handler)
+        signal.signal(signal.SIGTERM, handler)
+
+    def _serve(self, timeout_s: float | None) -> None:
+        """Wait up to timeout_s for input, then let every face handle what is there."""
+        ready = self._selector.select(timeout_s)
+        faces = {key.data for key, _ in ready} if ready else ()
+        for face in self.faces:
+            if face in faces or face is self.can_face:  # python-can buffers frames itself
+                face.service(self.t_s)
+
+    def _wait_for_control(self) -> None:
+        while not self._in_control and not self._stopping:
+            self._serve(0.05)
+
+    def run(self) -> None:
+        cfg = self.config
+        if cfg.clock == "lockstep" and cfg.wait_for_control and cfg.pump_face != "none":
+            self._wait_for_control()
+        wall_start = time.monotonic()
+        try:
+            for k in range(cfg.duration_s):
+                if self._stopping:
+                    break
+                self.tick = k
+                self.t_s = k * TS_S
+                sample = self._patient_sample(k)
+                reading = self.bis_model.update(sample)
+                self._command_seen = False
+                sample_sent = self.bis_face.publish(self.t_s, reading) if self.bis_face else False
+                if self.can_face is not None:
+                    if k % TIME_PERIOD_TICKS == 0:
+                        self.bus.send(can_time_message(self.t_s))
+                    self.bus.send(SYNC_MESSAGE)
+                    self.can_face.on_sync(self.t_s)  # the hub does not echo our own SYNC
+                if self.serial_face is not None:
+                    self.serial_face.publish(self.t_s)
+                self._window(k, sample_sent, wall_start)
+                if self.can_face is not None:
+                    self.can_face.apply_pending(self.t_s)
+                delivered = self.pump.tick(self.t_s, TS_S)
+                for alarm in delivered.alarms_raised:
+                    self.event("alarm_raised", "pump", alarm=alarm.name)
+                for alarm in delivered.alarms_cleared:
+                    self.event("alarm_cleared", "pump", alarm=alarm.name)
+                rate_mg_min = delivered.mean_rate_ml_h * self.pump.config.concentration_mg_ml / 60.0
+                if cfg.pump_face == "none":
+                    rate_mg_min = rate_at(cfg.rate_profile, self.t_s)
+                self._write_trend(sample, reading, rate_mg_min)
+                self.patient.step(rate_mg_min)
+                self.stats["ticks"] += 1
+        finally:
+            self.event("rig_end", ticks=self.stats["ticks"], windows_timed_out=self.stats["windows_timed_out"],
+                       wall_s=round(time.monotonic() - wall_start, 3))
+
+    def _patient_sample(self, k: int):
+        sample = self.patient.sample()
+        replay = self.config.replay_bis
+        if replay is not None:
+            bis = replay[min(k, len(replay) - 1)]
+            sample = replace(sample, bis_true=bis, bis_measured=bis)
+        return sample
+
+    def _window(self, k: int, sample_sent: bool, wall_start: float) -> None:
+        cfg = self.config
+        if cfg.clock == "realtime":
+            deadline = wall_start + (k + 1) * TS_S / cfg.speed
+            while not self._stopping:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    break
+                self._serve(left)
+            return
+        # The CAN host answers every SYNC; the Asena host answers every BIS sample.
+        awaited = "pump-can" in self._controlled_by or (sample_sent and "pump-serial" in self._controlled_by)
+        if not awaited or not self._in_control:
+            self._serve(0)
+            return
+        deadline = time.monotonic() + cfg.window_limit_s
+        while not self._command_seen and not self._stopping:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                self.stats["windows_timed_out"] += 1
+                if self.stats["windows_timed_out"] in (1, 10, 100, 1000):
+                    self.event("window_timeout", count=self.stats["windows_timed_out"])
+                break
+            self._serve(left)
+
+    def _write_trend(self, sample, reading, rate_mg_min: float) -> None:
+        if self.trend is not None:
+            self.trend.write(**trend_row(phase_at(self.config.phases, sample.t_s), sample, reading,
+                                         self.pump, rate_mg_min))
+
+    def close(self) -> None:
+        for face in self.faces:
+            try:
+                face.close()
+            except Exception:  # closing must go on for every face
+                log.exception("closing a face")
+        if self.bus is not None:
+            self.bus.shutdown()
+        if self.hub is not None:
+            self.hub.stop()
+        if self.trend is not None:
+            self.trend.close()
+        self.events.close()
+        if self.config.endpoints_path:
+            Path(self.config.endpoints_path).unlink(missing_ok=True)

@@ -1,0 +1,88 @@
+"""`hil rig`: the patient and both device emulators under one clock."""
+from __future__ import annotations
+
+import json
+import logging
+import sys
+from pathlib import Path
+
+from emulators.rig import BIS_MODES, CLOCKS, PUMP_FACES, Rig
+from tools.rig_setup import rig_config
+from tools.scenario import ScenarioError, load_scenario
+from tools.usage import UsageError
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "rig", help="run the simulated patient, the BIS monitor and the syringe pump",
+        description="Run the rig. The patient, noise, stimulation and seed come from a scenario "
+                    "(--scenario) and the options below, which override it.")
+    p.add_argument("--scenario", default="nominal-induction", metavar="NAME|FILE",
+                   help="a built-in scenario name (hil scenarios) or a TOML file (default nominal-induction)")
+    p.add_argument("--patient", type=int, metavar="N", help="table patient 1-13 (overrides the scenario's)")
+    p.add_argument("--duration", type=int, metavar="SECONDS", help="simulation time, then the rig ends")
+    p.add_argument("--clock", choices=CLOCKS)
+    p.add_argument("--speed", type=float, help="realtime: simulated seconds per wall second")
+    p.add_argument("--window-limit", type=float, metavar="SECONDS",
+                   help="lockstep: wall-clock limit of a tick's window")
+    p.add_argument("--pump", choices=PUMP_FACES, default="both", help="the pump's wire face (default both)")
+    p.add_argument("--bis-mode", choices=BIS_MODES)
+    p.add_argument("--bis-processing", choices=("ideal", "realistic"))
+    p.add_argument("--noise", action="store_true", help="add BIS measurement noise (needs --seed)")
+    p.add_argument("--seed", type=int, help="noise seed")
+    p.add_argument("--can", metavar="JSON", help='a python-can configuration, e.g. '
+                   '\'{"interface": "socketcan", "channel": "vcan0"}\' (default: an embedded loopback hub)')
+    p.add_argument("--endpoints", metavar="FILE", help="write the ports and bus as JSON once open")
+    p.add_argument("--record", metavar="DIR", help="write trend.csv, events.jsonl, can.log, serial captures")
+    p.add_argument("--run-dir", metavar="DIR", help="where the port symlinks go (default: a new temp dir)")
+    p.add_argument("--no-wait", action="store_true",
+                   help="lockstep: start ticking without waiting for a controller to take the pump")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    try:
+        scenario = load_scenario(args.scenario)
+    except ScenarioError as error:
+        raise UsageError(str(error)) from None
+    overrides = dict(duration_s=args.duration, clock=args.clock, speed=args.speed,
+                     window_limit_s=args.window_limit, pump_face=args.pump, bis_mode=args.bis_mode,
+                     bis_processing=args.bis_processing)
+    if args.patient is not None:
+        from emulators.patient import table_patient
+        try:
+            overrides["patient"] = table_patient(args.patient)
+        except ValueError as error:
+            raise UsageError(str(error)) from None
+        overrides["patient_label"] = str(args.patient)
+    if args.noise:
+        if args.seed is None:
+            raise UsageError("--noise needs --seed S (every random choice takes a seed)")
+        overrides["noise_seed"] = args.seed
+    if args.no_wait:
+        overrides["wait_for_control"] = False
+    can = None
+    if args.can:
+        try:
+            can = json.loads(args.can)
+        except json.JSONDecodeError as error:
+            raise UsageError(f"--can is not valid JSON: {error}") from None
+    try:
+        config = rig_config(scenario, record_dir=Path(args.record) if args.record else None,
+                            endpoints_path=Path(args.endpoints) if args.endpoints else None,
+                            run_dir=Path(args.run_dir) if args.run_dir else None, can=can, **overrides)
+    except ValueError as error:
+        raise UsageError(str(error)) from None
+    logging.basicConfig(level=logging.WARNING, format="%(name)s: %(message)s")
+    rig = Rig(config)
+    rig.install_signal_handlers()
+    try:
+        endpoints = rig.open()
+        print(f"rig: {config.clock} clock, patient {config.patient_label}, {config.duration_s} s; "
+              f"endpoints: {json.dumps(endpoints)}", file=sys.stderr, flush=True)
+        rig.run()
+    finally:
+        rig.close()
+    print(f"rig: ended after {rig.stats['ticks']} ticks "
+          f"({rig.stats['windows_timed_out']} windows timed out)", file=sys.stderr)
+    return 0
