@@ -1,0 +1,184 @@
+"""A closed-loop session end to end: the rig and the controller as separate
+processes, talking only through the BIS port and the pump's bus or port.
+
+The session folder (DESIGN.md, "The record of a session"):
+  scenario.toml      the scenario as run
+  trend.csv          the rig's trend, one row per simulated second
+  events.jsonl       faults, alarms, supervisor-relevant events, the session's own
+  can.log            the CAN traffic (candump format), with the CAN pump
+  bis-serial.bin, pump-serial.bin   raw serial captures
+  controller.jsonl   every sample, command, reply and decision of the controller
+  rig.log, controller.stderr.log    the processes' own diagnostics
+  metrics.json       per scored phase
+  session.png        BIS and infusion rate against time
+"""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from tools.metrics import metrics_from_trend
+from tools.scenario import Scenario, scenario_to_toml
+
+# A session whose processes do not finish in this many wall seconds per
+# simulated hour is stopped and recorded as such (lockstep runs far faster).
+STARTUP_LIMIT_S = 60.0
+
+
+@dataclass
+class SessionResult:
+    out_dir: Path
+    status: str                     # "completed", "interrupted", "rig failed", "controller failed", ...
+    wall_s: float
+    metrics: dict = field(default_factory=dict)
+    problems: list[str] = field(default_factory=list)
+
+    @property
+    def ok(self) -> bool:
+        return self.status == "completed"
+
+
+def controller_command(scenario: Scenario, endpoints: Path, log_path: Path) -> list[str]:
+    command = [sys.executable, "-m", "tools.cli", "controller", "--endpoints", str(endpoints),
+               "--algorithm", scenario.algorithm.name, "--pump", scenario.pump.face,
+               "--target", repr(scenario.target_bis), "--seed", str(scenario.algorithm.seed),
+               "--log", str(log_path), "--wait-endpoints", str(STARTUP_LIMIT_S)]
+    for key, value in scenario.algorithm.settings:
+        command += ["--setting", f"{key}={json.dumps(value)}"]
+    return command
+
+
+def rig_command(scenario: Scenario, scenario_path: Path, out_dir: Path, endpoints: Path,
+                run_dir: Path) -> list[str]:
+    # The rig opens only the face the controller uses, as a bedside has one pump.
+    return [sys.executable, "-m", "tools.cli", "rig", "--scenario", str(scenario_path),
+            "--pump", scenario.pump.face, "--record", str(out_dir), "--endpoints", str(endpoints),
+            "--run-dir", str(run_dir)]
+
+
+def _append_event(out_dir: Path, kind: str, **fields) -> None:
+    with open(out_dir / "events.jsonl", "a") as f:
+        f.write(json.dumps({"t_s": None, "kind": kind, "source": "session", **fields}, sort_keys=True) + "\n")
+
+
+def _stop(process: subprocess.Popen, grace_s: float = 5.0) -> int | None:
+    if process.poll() is None:
+        process.send_signal(signal.SIGTERM)
+        try:
+            process.wait(grace_s)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait()
+    return process.returncode
+
+
+def run_session(scenario: Scenario, out_dir: Path, wall_limit_s: float | None = None,
+                plots: bool = True) -> SessionResult:
+    """Run one scenario through the processes; always leave a readable record."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    for stale in ("trend.csv", "events.jsonl", "controller.jsonl", "can.log", "metrics.json"):
+        (out_dir / stale).unlink(missing_ok=True)
+    scenario_path = out_dir / "scenario.toml"
+    scenario_path.write_text(scenario_to_toml(scenario))
+    if wall_limit_s is None:
+        wall_limit_s = STARTUP_LIMIT_S + scenario.duration_s * (scenario.clock.window_limit_s
+                                                                if scenario.clock.mode == "lockstep"
+                                                                else 1.0 / scenario.clock.speed)
+    run_dir = Path(tempfile.mkdtemp(prefix="hil-session-"))
+    endpoints = run_dir / "endpoints.json"
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    problems: list[str] = []
+    status = "completed"
+    start = time.monotonic()
+    with open(out_dir / "rig.log", "w") as rig_log, open(out_dir / "controller.stderr.log", "w") as ctl_log:
+        rig = subprocess.Popen(rig_command(scenario, scenario_path, out_dir, endpoints, run_dir), stdout=rig_log,
+                               stderr=subprocess.STDOUT, env=env, start_new_session=True)
+        controller = subprocess.Popen(controller_command(scenario, endpoints, out_dir / "controller.jsonl"),
+                                      stdout=ctl_log, stderr=subprocess.STDOUT, env=env,
+                                      start_new_session=True)
+        try:
+            while rig.poll() is None:
+                if controller.poll() is not None and controller.returncode != 0:
+                    status = "controller failed"
+                    problems.append(f"the controller exited with status {controller.returncode} "
+                                    f"(see controller.stderr.log)")
+                    break
+                if time.monotonic() - start > wall_limit_s:
+                    status = "timed out"
+                    problems.append(f"the session did not end within {wall_limit_s:.0f} s of wall time")
+                    break
+                time.sleep(0.05)
+        except KeyboardInterrupt:
+            status = "interrupted"
+            problems.append("interrupted by the user (Ctrl-C); the record holds what was done until then")
+        rig_status = _stop(rig)
+        if status == "completed" and rig_status != 0:
+            status = "rig failed"
+            problems.append(f"the rig exited with status {rig_status} (see rig.log)")
+        # The controller notices the rig has gone; give it a moment to log that.
+        try:
+            controller.wait(3.0)
+        except subprocess.TimeoutExpired:
+            pass
+        _stop(controller)
+    wall_s = time.monotonic() - start
+    _append_event(out_dir, "session_end", status=status, wall_s=round(wall_s, 3), problems=problems)
+    result = SessionResult(out_dir, status, wall_s, problems=problems)
+    result.metrics = write_metrics(scenario, out_dir)
+    if plots:
+        draw_plots(scenario, out_dir)
+    return result
+
+
+def write_metrics(scenario: Scenario, out_dir: Path) -> dict:
+    """metrics.json: one object per scored phase (from the trend alone)."""
+    trend_path = out_dir / "trend.csv"
+    metrics = {}
+    if trend_path.exists():
+        try:
+            per_phase = metrics_from_trend(trend_path, target=scenario.target_bis)
+        except ValueError as error:  # an empty or unreadable trend
+            per_phase = {"error": str(error)}
+        scored = {w.name for w in scenario.windows() if w.scored}
+        metrics = {k: v for k, v in per_phase.items() if k in scored or k == "error"}
+    (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=1, sort_keys=True) + "\n")
+    return metrics
+
+
+def draw_plots(scenario: Scenario, out_dir: Path) -> list[Path]:
+    from tools.plots import plot_session
+    trend_path = out_dir / "trend.csv"
+    if not trend_path.exists():
+        return []
+    out = out_dir / "session.png"
+    try:
+        plot_session(trend_path, out, title=f"{scenario.name}: {scenario.algorithm.name}, "
+                                          f"{scenario.pump.face} pump, {scenario.bis.mode} BIS",
+                     target=scenario.target_bis)
+    except ValueError:
+        return []
+    return [out]
+
+
+def summary_lines(scenario: Scenario, result: SessionResult) -> list[str]:
+    lines = [f"session {scenario.name}: {result.status} in {result.wall_s:.1f} s wall "
+             f"({scenario.duration_s:g} s simulated); record in {result.out_dir}"]
+    lines += [f"  problem: {p}" for p in result.problems]
+    keys = ("IAE", "MDPE", "MDAPE", "WOBBLE", "TV", "Q", "TT", "BIS_NADIR", "ST20")
+    for phase, values in result.metrics.items():
+        if not isinstance(values, dict):
+            continue
+        cells = []
+        for key in keys:
+            value = values.get(key)
+            cells.append(f"{key} {'-' if value is None else format(value, '.4g')}")
+        lines.append(f"  {phase:>11}: " + ", ".join(cells))
+    return lines
