@@ -26,7 +26,7 @@ What it does, in the spec's terms:
   extension) acknowledges them all;
 - `INF_RATE^x^ml/h` sets the model's rate on receipt, `INF_STOP` stops it (the
   wire refuses 0 ml/h, so that is how a host commands 0): after either, and
-  after its reply is written, `link.command_received()` closes the rig's
+  before its reply is written, `link.command_received()` closes the rig's
   lockstep window, whether the pump accepted the command or refused it (a
   refused command also ends the controller's cycle; waiting for the window's
   wall-clock limit would only slow the run);
@@ -127,9 +127,12 @@ class AsenaPumpFace:
                     self._send(reply)
                 continue
             self.counters_.frames += 1
-            self._send(self._answer(item, t_s))
+            reply = self._answer(item, t_s)
             if item.command in _TERMINAL and (item.command == "INF_STOP" or item.args):
-                self.link.command_received()   # after applying and answering: closes the window
+                # applied: this closes the rig's window (signalled before the reply goes
+                # out, so a host that has the reply knows the rig has the command)
+                self.link.command_received()
+            self._send(reply)
 
     def publish(self, t_s: float) -> None:
         """Tick boundary: a real GH sends nothing unprompted; keep the state in step."""
