@@ -88,6 +88,8 @@ class RigConfig:
     rate_profile: tuple = ((0.0, 0.0),)
     # A replayed BIS trend (one value a second, None = no value) instead of the patient.
     replay_bis: tuple | None = None
+    # The nurse: swaps in a full syringe when the remaining volume falls below this.
+    swap_below_ml: float | None = None
 
     def __post_init__(self):
         def check(name, value, allowed):
@@ -133,6 +135,15 @@ def simulated_patient(config: RigConfig) -> SimulatedPatient:
         disturbance=disturbance_profile(config.disturbance) if stimulated else None,
         disturbance_start_s=config.disturbance_start_s or 0.0, drift_seed=config.drift_seed,
         drift_cv=config.drift_cv, drift_tau_s=config.drift_tau_s)
+
+
+def swap_syringe_if_low(pump: SyringePump, below_ml: float | None) -> bool:
+    """The nurse's part of a long surgery: a full syringe when this one runs low.
+    Loading a syringe stops the pump; the controller restarts it on its next cycle."""
+    if below_ml and pump.remaining_ml < below_ml:
+        pump.load_syringe(pump.config.syringe_ml)
+        return True
+    return False
 
 
 def phase_at(phases, t_s: float) -> str:
@@ -317,6 +328,8 @@ class Rig:
                 for alarm in delivered.alarms_cleared:
                     self.event("alarm_cleared", "pump", alarm=alarm.name)
                 rate_mg_min = delivered.mean_rate_ml_h * self.pump.config.concentration_mg_ml / 60.0
+                if swap_syringe_if_low(self.pump, cfg.swap_below_ml):
+                    self.event("syringe_swapped", "nurse", volume_ml=self.pump.remaining_ml)
                 if cfg.pump_face == "none":
                     rate_mg_min = rate_at(cfg.rate_profile, self.t_s)
                 self._write_trend(sample, reading, rate_mg_min)

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from emulators.bis_model import BisMonitorModel
 from emulators.pump_model import PumpRefusal, SyringePump
-from emulators.rig import phase_at, simulated_patient, trend_row
+from emulators.rig import phase_at, simulated_patient, swap_syringe_if_low, trend_row
 from controller.algorithms import make_algorithm
 from tools.rig_setup import rig_config
 from tools.scenario import Scenario
@@ -52,6 +52,7 @@ def run_inprocess(scenario: Scenario) -> list[dict]:
                 pass  # as on the wire: the pump keeps its last accepted rate
         delivered = pump.tick(t_s, 1.0)
         rate_mg_min = delivered.mean_rate_ml_h * concentration / 60.0
+        swap_syringe_if_low(pump, config.swap_below_ml)
         rows.append(trend_row(phase_at(config.phases, t_s), sample, reading, pump, rate_mg_min))
         patient.step(rate_mg_min)
     return rows

@@ -40,6 +40,7 @@ def rig_config(scenario: Scenario, record_dir: Path | None = None, endpoints_pat
         window_limit_s=scenario.clock.window_limit_s,
         can=can,
         pump=pump_config(scenario),
+        swap_below_ml=scenario.pump.swap_below_ml or None,
         run_dir=run_dir,
         record_dir=record_dir,
         endpoints_path=endpoints_path,

@@ -168,6 +168,7 @@ class PumpSpec:
     on_host_loss: str = "stop"
     rate_resolution_ml_h: float = 0.1   # the pump's quantization of a set rate
     startup_delay: bool = False         # syringe compliance delay at start and rate changes
+    swap_below_ml: float = 0.0          # a nurse swaps in a full syringe below this (0: never)
 
 
 @dataclass(frozen=True)
@@ -688,7 +689,8 @@ def _read_pump(table: _Table | None) -> PumpSpec:
                     fill_ml=fill, on_host_loss=table.choice("on_host_loss", HOST_LOSS, "stop"),
                     rate_resolution_ml_h=table.number("rate_resolution_ml_h", 0.1, 0.0, 10.0,
                                                       low_open=True),
-                    startup_delay=table.boolean("startup_delay", False))
+                    startup_delay=table.boolean("startup_delay", False),
+                    swap_below_ml=table.number("swap_below_ml", 0.0, 0.0, float(syringe)))
     table.done()
     return spec
 
