@@ -1,0 +1,203 @@
+"""`hil controller`: the closed loop (the device under test), given the rig's endpoints.
+
+    hil controller --endpoints run/endpoints.json --algorithm amcnfc [--pump can|serial]
+                   [--target 50] [--seed N] [--setting KEY=VALUE ...] [--log FILE]
+                   [--wait-endpoints SECONDS]
+
+Everything is checked before anything starts (one error line, exit 2): the
+algorithm and its settings, the supervisor's (`--setting supervisor.hold_s=20`)
+and loop's (`--setting loop.rig_gone_after_s=60`) settings, the endpoints file
+(waited for: the rig writes it once its ports are open) and the fields the
+chosen pump needs. The controller reads the drug concentration from the pump,
+never from the endpoints file. Ends with exit 0 on SIGINT/SIGTERM or when the
+rig has gone (controller/loop.py), 1 when a device cannot be brought up or
+the loop fails.
+"""
+from __future__ import annotations
+
+import ast
+import dataclasses
+import json
+import math
+import os
+import sys
+import time
+
+from controller.algorithms import ALGORITHMS, make_algorithm, settings_fields
+from controller.loop import ControlLog, ControlLoop, LoopSettings
+from controller.supervisor import Supervisor, SupervisorSettings, supervisor_settings_fields
+from protocol import pump_profile
+from tools.usage import UsageError
+
+PUMPS = ("can", "serial")
+BIS_MODES = ("binary", "ascii")
+DEFAULT_WAIT_ENDPOINTS_S = 30.0
+
+
+def register(subparsers) -> None:
+    parser = subparsers.add_parser(
+        "controller", help="run a controller (AMCNFC, PID, event-PID) against the rig's devices")
+    parser.add_argument("--endpoints", required=True, metavar="FILE",
+                        help="the endpoints JSON the rig writes (hil rig --endpoints FILE)")
+    parser.add_argument("--algorithm", required=True, metavar="NAME",
+                        help=f"one of {', '.join(ALGORITHMS)}")
+    parser.add_argument("--pump", choices=PUMPS,
+                        help="which pump face to drive (default: can if the endpoints name a CAN bus, "
+                             "else serial)")
+    parser.add_argument("--target", type=float, default=50.0, metavar="BIS", help="target BIS (default 50)")
+    parser.add_argument("--seed", type=int, default=0, help="the algorithm's seed (default 0)")
+    parser.add_argument("--setting", action="append", default=[], metavar="KEY=VALUE",
+                        help="an algorithm setting (e.g. k=0.5), or supervisor.KEY / loop.KEY; "
+                             "VALUE is JSON (numbers, true, [..]) or text; repeatable")
+    parser.add_argument("--log", metavar="FILE", help="JSON-lines log (appended; default: standard output)")
+    parser.add_argument("--wait-endpoints", type=float, default=DEFAULT_WAIT_ENDPOINTS_S, metavar="SECONDS",
+                        help=f"how long to wait for the endpoints file (default {DEFAULT_WAIT_ENDPOINTS_S:g})")
+    parser.set_defaults(func=run)
+
+
+# --- validation (no I/O on devices) -----------------------------------------------------
+
+def parse_value(text: str):
+    """JSON first (numbers, true/false, null, lists), then a Python literal, else the text."""
+    try:
+        return json.loads(text)
+    except ValueError:
+        pass
+    try:
+        return ast.literal_eval(text)
+    except (ValueError, SyntaxError):
+        return text
+
+
+def parse_settings(items: list[str], algorithm: str) -> tuple[dict, dict, dict]:
+    """(algorithm settings, supervisor settings, loop settings) from KEY=VALUE items."""
+    groups = {"": {}, "supervisor": {}, "loop": {}}
+    known = {"": settings_fields(algorithm), "supervisor": supervisor_settings_fields(),
+             "loop": [f.name for f in dataclasses.fields(LoopSettings)]}
+    for item in items:
+        key, sep, value = item.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise UsageError(f"--setting expects KEY=VALUE, got {item!r}")
+        prefix, dot, name = key.partition(".")
+        group, name = (prefix, name) if dot and prefix in ("supervisor", "loop") else ("", key)
+        if name not in known[group]:
+            what = f"{group} setting {name!r}" if group else f"setting {name!r} for algorithm {algorithm!r}"
+            raise UsageError(f"--setting: unknown {what}; accepted: {', '.join(known[group])}"
+                             + ("" if group else " (and supervisor.KEY, loop.KEY)"))
+        groups[group][name] = parse_value(value.strip())
+    return groups[""], groups["supervisor"], groups["loop"]
+
+
+def wait_for_endpoints(path: str, wait_s: float) -> dict:
+    deadline = time.monotonic() + wait_s
+    while not os.path.exists(path):
+        if time.monotonic() >= deadline:
+            raise UsageError(f"--endpoints: {path} did not appear within {wait_s:g} s "
+                             "(is `hil rig --endpoints` running?)")
+        time.sleep(0.1)
+    try:
+        with open(path, encoding="utf-8") as f:
+            endpoints = json.load(f)
+    except (OSError, ValueError) as error:
+        raise UsageError(f"--endpoints: cannot read {path}: {error}") from None
+    if not isinstance(endpoints, dict):
+        raise UsageError(f"--endpoints: {path} must hold a JSON object, got {type(endpoints).__name__}")
+    return endpoints
+
+
+def check_endpoints(endpoints: dict, pump: str | None, path: str) -> dict:
+    """The fields the controller uses, checked; returns them with defaults filled in."""
+    def bad(field, message):
+        raise UsageError(f"--endpoints {path}: field {field!r} {message}")
+
+    bis = endpoints.get("bis")
+    if not isinstance(bis, str) or not bis:
+        bad("bis", f"must name the BIS monitor's port, got {bis!r}")
+    mode = endpoints.get("bis_mode", "binary")
+    if mode not in BIS_MODES:
+        bad("bis_mode", f"must be one of {', '.join(BIS_MODES)}, got {mode!r}")
+    if pump is None:
+        pump = "can" if "can" in endpoints else "serial" if "pump_serial" in endpoints else None
+        if pump is None:
+            raise UsageError(f"--endpoints {path}: names no pump (neither 'can' nor 'pump_serial')")
+    out = {"bis": bis, "bis_mode": mode, "pump": pump}
+    if pump == "can":
+        can_config = endpoints.get("can")
+        if not isinstance(can_config, dict) or "interface" not in can_config:
+            bad("can", f"must be a python-can configuration with 'interface' for --pump can, got {can_config!r}")
+        node_id = endpoints.get("pump_node_id", pump_profile.DEFAULT_NODE_ID)
+        if isinstance(node_id, bool) or not isinstance(node_id, int) or not 1 <= node_id <= 127:
+            bad("pump_node_id", f"must be an integer 1..127, got {node_id!r}")
+        eds = endpoints.get("pump_eds", str(pump_profile.EDS_PATH))
+        if not isinstance(eds, str) or not os.path.isfile(eds):
+            bad("pump_eds", f"must name an existing EDS file, got {eds!r}")
+        out.update(can=can_config, pump_node_id=node_id, pump_eds=eds)
+    else:
+        port = endpoints.get("pump_serial")
+        if not isinstance(port, str) or not port:
+            bad("pump_serial", f"must name the pump's serial port for --pump serial, got {port!r}")
+        out["pump_serial"] = port
+    speed = endpoints.get("speed", 1.0)
+    if isinstance(speed, bool) or not isinstance(speed, (int, float)) or not math.isfinite(speed) or speed <= 0:
+        bad("speed", f"must be a number > 0, got {speed!r}")
+    out["speed"] = float(speed)
+    return out
+
+
+# --- running ---------------------------------------------------------------------------
+
+def _open_clients(config: dict):
+    """The drivers, from the checked endpoints. Raises on a device that cannot be opened."""
+    from controller.bis_client import BisClient
+    bis = BisClient(config["bis"], mode=config["bis_mode"])
+    try:
+        if config["pump"] == "can":
+            from controller.pump_can_client import CanopenPumpClient
+            pump = CanopenPumpClient(config["can"], config["pump_node_id"], config["pump_eds"])
+        else:
+            from controller.pump_serial_client import AsenaPumpClient
+            pump = AsenaPumpClient(config["pump_serial"])
+    except BaseException:
+        bis.close()
+        raise
+    return bis, pump
+
+
+def run(args) -> int:
+    if args.algorithm not in ALGORITHMS:
+        raise UsageError(f"--algorithm: unknown {args.algorithm!r}; known: {', '.join(ALGORITHMS)}")
+    alg_settings, sup_settings, loop_settings = parse_settings(args.setting, args.algorithm)
+    try:
+        algorithm = make_algorithm(args.algorithm, target_bis=args.target, seed=args.seed, **alg_settings)
+        supervisor = Supervisor(SupervisorSettings(**sup_settings))
+        settings = LoopSettings(**loop_settings)
+    except (ValueError, TypeError) as error:
+        raise UsageError(str(error)) from None
+    if not (math.isfinite(args.wait_endpoints) and args.wait_endpoints >= 0):
+        raise UsageError(f"--wait-endpoints must be a number of seconds >= 0, got {args.wait_endpoints}")
+    config = check_endpoints(wait_for_endpoints(args.endpoints, args.wait_endpoints), args.pump,
+                             args.endpoints)
+    try:
+        log = ControlLog(args.log)
+    except OSError as error:
+        raise UsageError(f"--log: cannot open {args.log}: {error.strerror or error}") from None
+    try:
+        try:
+            bis, pump = _open_clients(config)
+        except Exception as error:   # a port or bus that cannot be opened: one line, exit 1
+            log.write("error", None, error=f"opening the devices: {error}")
+            print(f"hil controller: error: cannot open the devices: {error}", file=sys.stderr)
+            return 1
+        loop = ControlLoop(bis, pump, algorithm, supervisor, log, settings=settings,
+                           endpoints_path=args.endpoints, speed=config["speed"])
+        loop.install_signal_handlers()
+        try:
+            reason = loop.run()
+        except Exception as error:   # logged by the loop with its traceback
+            print(f"hil controller: error: {error}", file=sys.stderr)
+            return 1
+        print(f"hil controller: ended: {reason}", file=sys.stderr)
+        return 0
+    finally:
+        log.close()
