@@ -23,6 +23,7 @@ COMMAND_MODULES = [
     "tools.cmd_rig",
     "tools.cmd_daemons",
     "tools.cmd_session",
+    "tools.cmd_controller",
 ]
 
 
