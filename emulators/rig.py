@@ -37,7 +37,7 @@ import can
 from emulators.bis_model import BisMonitorModel
 from emulators.disturbance import disturbance as disturbance_profile
 from emulators.patient import Patient
-from emulators.pump_model import PumpConfig, SyringePump
+from emulators.pump_model import Alarm, PumpConfig, SyringePump
 from emulators.record import EventLog, TrendWriter
 from emulators.simulated_patient import SimulatedPatient
 from protocol import pump_profile
@@ -138,12 +138,16 @@ def simulated_patient(config: RigConfig) -> SimulatedPatient:
 
 
 def swap_syringe_if_low(pump: SyringePump, below_ml: float | None) -> bool:
-    """The nurse's part of a long surgery: a full syringe when this one runs low.
-    Loading a syringe stops the pump; the controller restarts it on its next cycle."""
-    if below_ml and pump.remaining_ml < below_ml:
-        pump.load_syringe(pump.config.syringe_ml)
-        return True
-    return False
+    """The nurse's part of a long surgery: when the near-empty alarm sounds (or the
+    syringe holds less than below_ml), a full syringe goes in and the alarm is
+    acknowledged. Loading a syringe stops the pump; the controller restarts it."""
+    if not below_ml:
+        return False
+    if pump.remaining_ml >= below_ml and Alarm.NEAR_EMPTY not in pump.alarms:
+        return False
+    pump.load_syringe(pump.config.syringe_ml)
+    pump.acknowledge_alarms()
+    return True
 
 
 def phase_at(phases, t_s: float) -> str:

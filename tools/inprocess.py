@@ -13,15 +13,24 @@ from emulators.bis_model import BisMonitorModel
 from emulators.pump_model import PumpRefusal, SyringePump
 from emulators.rig import phase_at, simulated_patient, swap_syringe_if_low, trend_row
 from controller.algorithms import make_algorithm
+from protocol import asena, bis_binary, pump_profile
 from tools.rig_setup import rig_config
 from tools.scenario import Scenario
 
-WIRE_RATE_STEP_ML_H = 0.01   # both wire faces carry rates in 0.01 ml/h
 ASENA_RATE_MIN_ML_H = 0.1    # the Asena wire refuses lower rates: the host sends INF_STOP
 
 
-def wire_rate_ml_h(rate_mg_min: float, concentration_mg_ml: float) -> float:
-    return round(rate_mg_min * 60.0 / concentration_mg_ml / WIRE_RATE_STEP_ML_H) * WIRE_RATE_STEP_ML_H
+def wire_rate_ml_h(rate_mg_min: float, concentration_mg_ml: float, face: str) -> float:
+    """The rate in ml/h as the driver puts it on the pump's wire (same rounding)."""
+    rate_ml_h = rate_mg_min * 60.0 / concentration_mg_ml
+    if face == "serial":
+        return float(asena.format_decimal(rate_ml_h, asena.RATE_DECIMALS))
+    return pump_profile.wire_to_rate_ml_h(pump_profile.rate_ml_h_to_wire(rate_ml_h))
+
+
+def bis_on_wire(bis: float) -> float:
+    """BIS as the monitor's frames carry it (tenths, in both modes)."""
+    return bis_binary.TrendBlock.from_values(bis=bis).bis
 
 
 def run_inprocess(scenario: Scenario) -> list[dict]:
@@ -40,7 +49,8 @@ def run_inprocess(scenario: Scenario) -> list[dict]:
         sample = patient.sample()
         reading = monitor.update(sample)
         if k % sample_period == 0 and reading.bis is not None:
-            rate_ml_h = wire_rate_ml_h(algorithm.update(reading.bis, t_s), concentration)
+            rate_mg_min = algorithm.update(bis_on_wire(reading.bis), t_s)
+            rate_ml_h = wire_rate_ml_h(rate_mg_min, concentration, scenario.pump.face)
             try:
                 if scenario.pump.face == "serial" and rate_ml_h < ASENA_RATE_MIN_ML_H:
                     pump.stop()

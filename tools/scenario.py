@@ -168,7 +168,7 @@ class PumpSpec:
     on_host_loss: str = "stop"
     rate_resolution_ml_h: float = 0.1   # the pump's quantization of a set rate
     startup_delay: bool = False         # syringe compliance delay at start and rate changes
-    swap_below_ml: float = 0.0          # a nurse swaps in a full syringe below this (0: never)
+    swap_below_ml: float = 5.0          # a nurse swaps in a full syringe below this (0: never)
 
 
 @dataclass(frozen=True)
@@ -690,7 +690,7 @@ def _read_pump(table: _Table | None) -> PumpSpec:
                     rate_resolution_ml_h=table.number("rate_resolution_ml_h", 0.1, 0.0, 10.0,
                                                       low_open=True),
                     startup_delay=table.boolean("startup_delay", False),
-                    swap_below_ml=table.number("swap_below_ml", 0.0, 0.0, float(syringe)))
+                    swap_below_ml=table.number("swap_below_ml", 5.0, 0.0, float(syringe)))
     table.done()
     return spec
 
