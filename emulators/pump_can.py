@@ -42,6 +42,9 @@ from protocol import pump_profile as pp
 log = logging.getLogger("hil.pump_can")
 
 MAX_FRAMES_PER_SERVICE = 10_000   # keeps one service() call bounded under a flood
+MAX_SDO_SEGMENTED_BYTES = 1024    # a segmented SDO download longer than this is aborted
+_ABORT_LENGTH_TOO_HIGH = 0x06070012   # CiA 301: length of service parameter too high
+_ABORT_COMMAND_SPECIFIER = 0x05040001  # CiA 301: command specifier not valid
 _EPS_S = 1e-9
 _HOST_LOSS = {pp.HOST_LOSS_STOP: "stop", pp.HOST_LOSS_KEEP_RATE: "keep"}
 _CONFIG_INDICES = range(0x2000, 0x2008)
@@ -75,6 +78,26 @@ def _set_pump_config(pump: SyringePump, **changes) -> None:
     pump.config = dataclasses.replace(pump.config, **changes)
 
 
+class _PumpSdoServer(canopen.sdo.SdoServer):
+    """canopen's SDO server with a bounded segmented download.
+
+    canopen appends every download segment to its buffer without a limit, so a
+    host sending segments without end grew the pump without bound (7 bytes a
+    frame). Every object of the pump is far shorter than MAX_SDO_SEGMENTED_BYTES:
+    past it the transfer is aborted (0x06070012) and ended. A segment with no
+    transfer in progress is aborted with 0x05040001 (canopen raised
+    AttributeError there and logged a traceback per frame).
+    """
+
+    def segmented_download(self, command, request):
+        if self._buffer is None:
+            raise SdoAbortedError(_ABORT_COMMAND_SPECIFIER)
+        if len(self._buffer) >= MAX_SDO_SEGMENTED_BYTES:
+            self._buffer = None
+            raise SdoAbortedError(_ABORT_LENGTH_TOO_HIGH)
+        super().segmented_download(command, request)
+
+
 class _PumpNode(canopen.LocalNode):
     """canopen's LocalNode without its NMT slave: the face does NMT and heartbeat itself.
 
@@ -86,6 +109,7 @@ class _PumpNode(canopen.LocalNode):
     def __init__(self, node_id: int, od):
         super().__init__(node_id, od)
         self._write_callbacks.remove(self.nmt.on_write)
+        self.sdo = _PumpSdoServer(self.sdo.rx_cobid, self.sdo.tx_cobid, self)
 
     def associate_network(self, network) -> None:
         super().associate_network(network)
@@ -587,11 +611,18 @@ class CanopenPumpFace:
         }.get(index)
         return live() if live is not None else None
 
+    def _check_subindex(self, index, subindex) -> None:
+        # LocalNode answers any sub-index of a VAR object with the VAR; CiA 301: only sub 0 exists
+        if subindex and isinstance(self.od[index], canopen.objectdictionary.ODVariable):
+            raise SdoAbortedError(0x06090011)
+
     def _on_read(self, index, subindex, od, **_):
+        self._check_subindex(index, subindex)
         return self._live(index, subindex)
 
     def _on_write(self, index, subindex, od, data, **_):
         """Check and apply an SDO write; raise SdoAbortedError to refuse it."""
+        self._check_subindex(index, subindex)
         value = od.decode_raw(data)
         key = (index, subindex)
         if index == pp.COMMAND_WORD.index:

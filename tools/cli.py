@@ -24,6 +24,7 @@ COMMAND_MODULES = [
     "tools.cmd_daemons",
     "tools.cmd_session",
     "tools.cmd_controller",
+    "tools.cmd_conformance",
 ]
 
 
