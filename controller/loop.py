@@ -164,9 +164,24 @@ class LoopSettings:
                 raise ValueError(f"loop setting {f.name} must be a number > 0, got {value!r}")
 
 
+_FIELD_NAMES: dict[type, tuple[str, ...]] = {}   # a dataclass type -> its field names (fields() is slow)
+
+
 def _jsonable(value):
-    if dataclasses.is_dataclass(value) and not isinstance(value, type):
-        return {f.name: _jsonable(getattr(value, f.name)) for f in dataclasses.fields(value)}
+    # Every record goes through here: the common types first, by exact type
+    # (an Enum, a subclass or anything else takes the general path below).
+    kind = type(value)
+    if kind is str or kind is int or kind is bool or value is None:
+        return value
+    if kind is float:
+        return value if math.isfinite(value) else str(value)
+    if kind is dict:
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    names = _FIELD_NAMES.get(kind)
+    if names is None and dataclasses.is_dataclass(value) and not isinstance(value, type):
+        names = _FIELD_NAMES[kind] = tuple(f.name for f in dataclasses.fields(value))
+    if names is not None:
+        return {name: _jsonable(getattr(value, name)) for name in names}
     if isinstance(value, enum.Enum):
         return _jsonable(value.value)
     if isinstance(value, bool) or value is None or isinstance(value, (int, str)):
@@ -180,6 +195,10 @@ def _jsonable(value):
     if isinstance(value, (list, tuple)):
         return [_jsonable(v) for v in value]
     return str(value)
+
+
+# json.dumps(allow_nan=False, separators=(",", ":")) without building an encoder per record
+_ENCODER = json.JSONEncoder(allow_nan=False, separators=(",", ":"))
 
 
 class ControlLog:
@@ -199,7 +218,7 @@ class ControlLog:
     def write(self, kind: str, t_s: float | None, **fields) -> None:
         record = {"kind": kind, "t_s": t_s, "wall_s": round(self._wall(), 6)}
         record.update(fields)
-        self._file.write(json.dumps(_jsonable(record), allow_nan=False, separators=(",", ":")) + "\n")
+        self._file.write(_ENCODER.encode(_jsonable(record)) + "\n")
         self._file.flush()
         self.records += 1
 

@@ -194,6 +194,7 @@ class CanopenPumpFace:
         self._powered = pump.powered
         self._subscribed: dict[str, int] = {}
         self._history: list[int] = []
+        self._live_values = self._live_table()
         self._boot(t_s)
 
     # ----- the rig's calls -------------------------------------------------------------
@@ -580,8 +581,6 @@ class CanopenPumpFace:
 
     def _live(self, index: int, subindex: int):
         """The raw value of an object that reflects the pump now; None for stored ones."""
-        pump = self.pump
-        cfg = pump.config
         if index == pp.ERROR_REGISTER.index:
             return pp.error_register(self.alarm_flags)
         if index == pp.ERROR_HISTORY_COUNT.index:
@@ -590,15 +589,22 @@ class CanopenPumpFace:
             return self._history[subindex - 1] if subindex <= len(self._history) else 0
         if (index, subindex) == (pp.SERIAL_NUMBER.index, pp.SERIAL_NUMBER.subindex):
             return self.serial_number
-        live = {
-            pp.CONCENTRATION.index: lambda: round(cfg.concentration_mg_ml * pp.CONCENTRATION_WIRE_PER_MG_ML),
-            pp.SYRINGE_SIZE.index: lambda: cfg.syringe_ml,
+        live = self._live_values.get(index)
+        return live() if live is not None else None
+
+    def _live_table(self) -> dict:
+        """index -> the function giving its live raw value (built once: TPDOs read it every tick).
+        Each reads the pump and its config when called: an SDO write replaces the config."""
+        pump = self.pump
+        return {
+            pp.CONCENTRATION.index: lambda: round(pump.config.concentration_mg_ml * pp.CONCENTRATION_WIRE_PER_MG_ML),
+            pp.SYRINGE_SIZE.index: lambda: pump.config.syringe_ml,
             pp.SYRINGE_FILL_VOLUME.index: lambda: round(pump.loaded_ml * pp.VOLUME_WIRE_PER_ML),
-            pp.RATE_MIN.index: lambda: round(cfg.rate_min_ml_h * pp.RATE_WIRE_PER_ML_H),
+            pp.RATE_MIN.index: lambda: round(pump.config.rate_min_ml_h * pp.RATE_WIRE_PER_ML_H),
             pp.RATE_MAX.index: lambda: round(pump.rate_limit_ml_h * pp.RATE_WIRE_PER_ML_H),
-            pp.NEAR_EMPTY_THRESHOLD.index: lambda: round(cfg.near_empty_ml * pp.VOLUME_WIRE_PER_ML),
+            pp.NEAR_EMPTY_THRESHOLD.index: lambda: round(pump.config.near_empty_ml * pp.VOLUME_WIRE_PER_ML),
             pp.OCCLUSION_LIMIT.index: lambda: pump.occlusion_threshold_mmhg,
-            pp.HOST_LOSS_ACTION.index: lambda: (pp.HOST_LOSS_KEEP_RATE if cfg.on_host_loss == "keep"
+            pp.HOST_LOSS_ACTION.index: lambda: (pp.HOST_LOSS_KEEP_RATE if pump.config.on_host_loss == "keep"
                                                 else pp.HOST_LOSS_STOP),
             pp.COMMAND_WORD.index: lambda: self._prev_word,
             pp.RATE_SETPOINT.index: lambda: round(pump.rate_set_ml_h * pp.RATE_WIRE_PER_ML_H),
@@ -608,8 +614,7 @@ class CanopenPumpFace:
             pp.REMAINING_VOLUME.index: lambda: max(0, round(pump.remaining_ml * pp.VOLUME_WIRE_PER_ML)),
             pp.LINE_PRESSURE.index: lambda: max(-32768, min(32767, round(pump.pressure_mmhg))),
             pp.ALARM_FLAGS.index: lambda: self.alarm_flags,
-        }.get(index)
-        return live() if live is not None else None
+        }
 
     def _check_subindex(self, index, subindex) -> None:
         # LocalNode answers any sub-index of a VAR object with the VAR; CiA 301: only sub 0 exists

@@ -4,6 +4,9 @@ One process, one thread for the devices (the embedded CAN hub, when no bus
 is configured, runs its own thread). Simulation time advances in ticks of
 Ts = 1 s. The order of a tick (see also ../shared/DESIGN.md, "Time"):
 
+0. the fault timeline (emulators/faults.py) starts and ends faults and lets
+   out what its links held (a controller_kill holds the clock here while
+   the session acts);
 1. the patient's state at t_k feeds the BIS monitor model;
 2. the BIS face publishes its sample for t_k (when due and asked for);
 3. CAN: SYNC (every tick) and TIME (at start and every TIME_PERIOD_TICKS),
@@ -27,6 +30,7 @@ import logging
 import os
 import selectors
 import signal
+import socket
 import tempfile
 import time
 from dataclasses import dataclass, field, replace
@@ -36,6 +40,7 @@ import can
 
 from emulators.bis_model import BisMonitorModel
 from emulators.disturbance import disturbance as disturbance_profile
+from emulators.faults import FaultTimeline, validate_schedule
 from emulators.patient import Patient
 from emulators.pump_model import Alarm, PumpConfig, SyringePump
 from emulators.record import EventLog, TrendWriter
@@ -51,6 +56,9 @@ SIM_EPOCH = datetime.datetime(2026, 1, 1, 8, 0, 0)
 
 TS_S = 1.0
 TIME_PERIOD_TICKS = 60
+# selectors round a wait's timeout up to whole milliseconds (epoll): a realtime window's
+# last part is slept precisely instead, or ticks would start up to 1 ms late.
+SELECT_RESOLUTION_S = 0.001
 CLOCKS = ("lockstep", "realtime")
 PUMP_FACES = ("can", "serial", "both", "none")
 BIS_MODES = ("binary", "ascii")
@@ -90,6 +98,12 @@ class RigConfig:
     replay_bis: tuple | None = None
     # The nurse: swaps in a full syringe when the remaining volume falls below this.
     swap_below_ml: float | None = None
+    # Fault timeline (emulators/faults.py): (t_s, kind, params) with params (name, value) pairs.
+    events: tuple = ()
+    events_seed: int = 0
+    control: bool = True                   # run-time faults: UDP on 127.0.0.1 ("control" endpoint)
+    # ticks.csv in record_dir: each tick's wall-clock times (hil bench: jitter, latency).
+    tick_log: bool = False
 
     def __post_init__(self):
         def check(name, value, allowed):
@@ -106,6 +120,9 @@ class RigConfig:
             raise ValueError(f"speed must be positive, got {self.speed!r}")
         if not self.window_limit_s > 0:
             raise ValueError(f"window limit must be positive, got {self.window_limit_s!r}")
+        validate_schedule(self.events, self.pump.syringe_ml)  # FaultError (a ValueError) names the event
+        if self.tick_log and self.record_dir is None:
+            raise ValueError("the tick log needs a record folder (record_dir)")
 
 
 def can_time_message(t_s: float) -> can.Message:
@@ -116,6 +133,31 @@ def can_time_message(t_s: float) -> can.Message:
     days = (now.date() - datetime.date(1984, 1, 1)).days
     return can.Message(arbitration_id=pump_profile.TIME_COB_ID, is_extended_id=False,
                        data=ms.to_bytes(4, "little") + days.to_bytes(2, "little"))
+
+
+class TickBatch:
+    """One TCP segment for a tick's frames (TIME, SYNC, TPDOs, heartbeat) on a bus that is
+    python-can's socketcand client (the embedded hub): TCP_CORK while they are sent, so
+    the hub and the controller wake once a tick instead of once a frame. The frames and
+    their order are unchanged; any other bus is left alone."""
+
+    def __init__(self, bus):
+        # python-can keeps the socket in a name-mangled attribute (as pump_can.bus_fds reads it)
+        sock = getattr(bus, "_SocketCanDaemonBus__socket", None)
+        self._sock = sock if isinstance(sock, socket.socket) and hasattr(socket, "TCP_CORK") else None
+
+    def _cork(self, on: int) -> None:
+        if self._sock is not None:
+            try:
+                self._sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_CORK, on)
+            except OSError:   # the bus went away: its own send reports that
+                self._sock = None
+
+    def __enter__(self):
+        self._cork(1)
+
+    def __exit__(self, *exc) -> None:
+        self._cork(0)
 
 
 def rate_at(profile, t_s: float) -> float:
@@ -169,6 +211,35 @@ def trend_row(phase: str, sample, reading, pump: SyringePump, rate_mg_min: float
         pressure_mmhg=pump.pressure_mmhg, alarms="|".join(sorted(a.name for a in pump.alarms)))
 
 
+class TickLog:
+    """ticks.csv: per tick k, the wall-clock times (time.time(), the clock of the
+    controller's log `wall_s`) when the tick started, its BIS sample was written,
+    and the cycle's rate command reached the pump face (empty: none). Buffered,
+    not flushed per row: a benchmark record, kept out of the loop's cost."""
+
+    def __init__(self, path: Path):
+        self._file = open(path, "w")
+        self._file.write("k,start_wall_s,bis_wall_s,command_wall_s\n")
+        self.k, self.start_s, self.bis_s, self.command_s = 0, 0.0, None, None
+
+    def begin(self, k: int) -> None:
+        self.k, self.start_s, self.bis_s, self.command_s = k, time.time(), None, None
+
+    def sample_written(self) -> None:
+        self.bis_s = time.time()
+
+    def command_received(self) -> None:
+        if self.command_s is None:
+            self.command_s = time.time()
+
+    def end(self) -> None:
+        cells = (f"{v:.6f}" if v is not None else "" for v in (self.start_s, self.bis_s, self.command_s))
+        self._file.write(f"{self.k},{','.join(cells)}\n")
+
+    def close(self) -> None:
+        self._file.close()
+
+
 class Rig:
     """Open with `open()`, run with `run()`; `stop()` ends it at the next tick."""
 
@@ -193,14 +264,19 @@ class Rig:
             self.record_dir.mkdir(parents=True, exist_ok=True)
         self.events = EventLog(self.record_dir / "events.jsonl" if self.record_dir else None)
         self.trend = TrendWriter(self.record_dir / "trend.csv") if self.record_dir else None
+        self.tick_log = TickLog(self.record_dir / "ticks.csv") if config.tick_log else None
         self.pump = SyringePump(config.pump)
         self.patient = simulated_patient(config)
         self.bis_model = BisMonitorModel(processing=config.bis_processing, seed=config.bis_seed)
+        self.faults = FaultTimeline(config.events, seed=config.events_seed, log=self.event,
+                                    bis_model=self.bis_model if config.bis_monitor else None, pump=self.pump)
         self.endpoints: dict = {}
 
     # -- RigLink: what faces tell the rig -------------------------------------------------
     def command_received(self) -> None:
         self._command_seen = True
+        if self.tick_log is not None:
+            self.tick_log.command_received()
 
     def host_took_control(self, source: str = "rig") -> None:
         if source not in self._controlled_by:
@@ -237,7 +313,8 @@ class Rig:
         capture = (lambda name: self.record_dir / f"{name}.bin") if self.record_dir else (lambda name: None)
         self.endpoints = {"clock": cfg.clock, "speed": cfg.speed}
         if cfg.bis_monitor:
-            bis_port = PtyPort(run_dir / "bis", capture_path=capture("bis-serial"))
+            bis_port = self.faults.wrap_port("bis", PtyPort(run_dir / "bis",
+                                                            capture_path=capture("bis-serial")))
             self.bis_face = BisMonitorFace(bis_port, self.bis_model, mode=cfg.bis_mode,
                                            ascii_period_s=cfg.bis_ascii_period_s, link=self.face_link("bis"))
             self.faces.append(self.bis_face)
@@ -247,7 +324,8 @@ class Rig:
                                   concentration_mg_ml=cfg.pump.concentration_mg_ml)
         if cfg.pump_face in ("serial", "both"):
             from emulators.pump_serial import AsenaPumpFace
-            pump_port = PtyPort(run_dir / "pump", capture_path=capture("pump-serial"))
+            pump_port = self.faults.wrap_port("pump", PtyPort(run_dir / "pump",
+                                                              capture_path=capture("pump-serial")))
             self.serial_face = AsenaPumpFace(pump_port, self.pump, link=self.face_link("pump-serial"))
             self.faces.append(self.serial_face)
             self.endpoints["pump_serial"] = str(run_dir / "pump")
@@ -260,10 +338,17 @@ class Rig:
                 self.hub = CanHub(log_path=log_path, clock=self._bus_time).start()
                 can_config = dict(self.hub.can_config, tcp_tune=True)
             self.bus = open_can(can_config)
-            self.can_face = CanopenPumpFace(self.bus, self.pump, node_id=cfg.pump_node_id,
-                                            link=self.face_link("pump-can"))
+            self._tick_batch = TickBatch(self.bus)
+            # the face gets the bus through the fault layer (its drop cable); SYNC/TIME do not
+            self.can_face = CanopenPumpFace(self.faults.wrap_bus(self.bus), self.pump,
+                                            node_id=cfg.pump_node_id, link=self.face_link("pump-can"))
             self.faces.append(self.can_face)
             self.endpoints["can"] = can_config
+        self.faults.bind_faces(bis=self.bis_face, pump=self.serial_face, can=self.can_face)
+        if cfg.control:
+            control = self.faults.open_control()
+            self.faces.append(control)     # a face: the selector wakes it, _serve answers it
+            self.endpoints["control"] = control.address
         for face in self.faces:
             for fd in face.fds():
                 self._selector.register(fd, selectors.EVENT_READ, face)
@@ -312,15 +397,27 @@ class Rig:
                     break
                 self.tick = k
                 self.t_s = k * TS_S
-                sample = self._patient_sample(k)
+                self.faults.tick(self.t_s)   # faults start and end; held bytes and frames go out
+                if self.faults.waiting():    # controller_kill: the session acts, the clock waits
+                    paused_s = time.monotonic()
+                    while self.faults.waiting() and not self._stopping:
+                        self._serve(0.05)
+                    if cfg.clock == "realtime":
+                        wall_start += time.monotonic() - paused_s   # a pause is no lateness
+                if self.tick_log is not None:
+                    self.tick_log.begin(k)
+                sample = self.faults.measured(self._patient_sample(k))
                 reading = self.bis_model.update(sample)
                 self._command_seen = False
                 sample_sent = self.bis_face.publish(self.t_s, reading) if self.bis_face else False
+                if sample_sent and self.tick_log is not None:
+                    self.tick_log.sample_written()
                 if self.can_face is not None:
-                    if k % TIME_PERIOD_TICKS == 0:
-                        self.bus.send(can_time_message(self.t_s))
-                    self.bus.send(SYNC_MESSAGE)
-                    self.can_face.on_sync(self.t_s)  # the hub does not echo our own SYNC
+                    with self._tick_batch:
+                        if k % TIME_PERIOD_TICKS == 0:
+                            self.bus.send(can_time_message(self.t_s))
+                        self.bus.send(SYNC_MESSAGE)
+                        self.can_face.on_sync(self.t_s)  # the hub does not echo our own SYNC
                 if self.serial_face is not None:
                     self.serial_face.publish(self.t_s)
                 self._window(k, sample_sent, wall_start)
@@ -339,7 +436,10 @@ class Rig:
                 self._write_trend(sample, reading, rate_mg_min)
                 self.patient.step(rate_mg_min)
                 self.stats["ticks"] += 1
+                if self.tick_log is not None:
+                    self.tick_log.end()
         finally:
+            self.faults.finish(self.t_s)
             self.event("rig_end", ticks=self.stats["ticks"], windows_timed_out=self.stats["windows_timed_out"],
                        wall_s=round(time.monotonic() - wall_start, 3))
 
@@ -359,7 +459,11 @@ class Rig:
                 left = deadline - time.monotonic()
                 if left <= 0:
                     break
-                self._serve(left)
+                if left > SELECT_RESOLUTION_S:
+                    self._serve(left - SELECT_RESOLUTION_S)
+                else:           # then what came in meanwhile, still in this window
+                    time.sleep(left)
+                    self._serve(0)
             return
         # The CAN host answers every SYNC; the Asena host answers every BIS sample.
         awaited = "pump-can" in self._controlled_by or (sample_sent and "pump-serial" in self._controlled_by)
@@ -393,6 +497,8 @@ class Rig:
             self.hub.stop()
         if self.trend is not None:
             self.trend.close()
+        if self.tick_log is not None:
+            self.tick_log.close()
         self.events.close()
         if self.config.endpoints_path:
             Path(self.config.endpoints_path).unlink(missing_ok=True)

@@ -25,6 +25,7 @@ COMMAND_MODULES = [
     "tools.cmd_session",
     "tools.cmd_controller",
     "tools.cmd_conformance",
+    "tools.cmd_fault",
 ]
 
 

@@ -37,6 +37,8 @@ def register(subparsers) -> None:
     p.add_argument("--run-dir", metavar="DIR", help="where the port symlinks go (default: a new temp dir)")
     p.add_argument("--no-wait", action="store_true",
                    help="lockstep: start ticking without waiting for a controller to take the pump")
+    p.add_argument("--tick-log", action="store_true",
+                   help="write ticks.csv in the record folder: each tick's wall-clock times (for hil bench)")
     p.set_defaults(func=run)
 
 
@@ -61,6 +63,10 @@ def run(args) -> int:
         overrides["noise_seed"] = args.seed
     if args.no_wait:
         overrides["wait_for_control"] = False
+    if args.tick_log:
+        if not args.record:
+            raise UsageError("--tick-log needs --record DIR (ticks.csv goes into the record folder)")
+        overrides["tick_log"] = True
     can = None
     if args.can:
         try:

@@ -27,6 +27,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from emulators.disturbance import PROFILES
+from emulators.faults import CAN_ONLY_KINDS, FAULT_KINDS, Param  # noqa: F401  (Param: re-exported)
 from emulators.patient import (DEFAULT_CV, NOMINAL_PATIENT, PATIENTS, SEXES, Patient, PKParams,
                                table_patient, virtual_patients)
 from protocol.asena import RATE_MAX_BY_SYRINGE_ML
@@ -292,52 +293,10 @@ class Scenario:
 
 
 # --- fault kinds: the parameters each takes -----------------------------------
-
-@dataclass(frozen=True)
-class Param:
-    kind: str                    # "float" | "choice"
-    low: float | None = None
-    high: float | None = None
-    low_open: bool = False       # low itself refused
-    choices: tuple[str, ...] = ()
-    required: bool = True
-    note: str = ""
-
-
-def _duration():
-    return Param("float", 0.0, MAX_DURATION_S, low_open=True, note="s")
-
-
-def _rate():
-    return Param("float", 0.0, 1.0, low_open=True, note="fraction of bytes/frames")
-
-
-# kind -> {parameter: Param}, in the order the writer emits them
-EVENT_KINDS: dict[str, dict[str, Param]] = {
-    "bis_unplugged": {"duration_s": _duration()},
-    "sensor_off": {"duration_s": _duration()},
-    "lead_off": {"duration_s": _duration()},
-    "artifact": {"duration_s": _duration(), "sqi_pct": Param("float", 0.0, 100.0)},
-    "noise_burst": {"duration_s": _duration(), "std_bis": Param("float", 0.0, 50.0, low_open=True)},
-    "serial_corruption": {"port": Param("choice", choices=("bis", "pump")), "rate": _rate(),
-                          "duration_s": _duration()},
-    "serial_loss": {"port": Param("choice", choices=("bis", "pump")), "rate": _rate(),
-                    "duration_s": _duration()},
-    "can_frame_loss": {"rate": _rate(), "duration_s": _duration()},
-    "can_delay": {"delay_ms": Param("float", 0.0, 60000.0, low_open=True), "duration_s": _duration()},
-    "latency": {"link": Param("choice", choices=("bis", "pump", "can")),
-                "delay_ms": Param("float", 0.0, 60000.0),
-                "jitter_ms": Param("float", 0.0, 60000.0, required=False),
-                "duration_s": _duration()},
-    "pump_power_loss": {"duration_s": _duration()},
-    "occlusion": {"duration_s": _duration()},
-    "syringe_empty": {},
-    "syringe_volume": {"volume_ml": Param("float", 0.0, max(SYRINGES_ML))},
-    "controller_kill": {"restart_after_s": Param("float", 0.0, MAX_DURATION_S, low_open=True,
-                                                 required=False, note="omitted: not restarted")},
-}
-# kinds that act on the CAN bus, so need pump.face = "can"
-_CAN_ONLY_KINDS = ("can_frame_loss", "can_delay")
+# The schema lives with the fault layer (emulators/faults.py), so that the rig's
+# run-time trigger checks a fault exactly as a scenario's event is checked.
+EVENT_KINDS = FAULT_KINDS      # kind -> {parameter: Param}, in the order the writer emits them
+_CAN_ONLY_KINDS = CAN_ONLY_KINDS  # kinds that act on the CAN bus, so need pump.face = "can"
 
 EXPECT_KEYS = ("detected_by", "within_s", "decision", "pump_state", "alarms",
                "recovered_within_s", "record_complete")

@@ -79,6 +79,118 @@ def _stop(process: subprocess.Popen, grace_s: float = 5.0) -> int | None:
     return process.returncode
 
 
+class _Controller:
+    """The controller process, which a controller_kill fault kills and restarts."""
+
+    def __init__(self, command: list[str], log, env: dict):
+        self.command, self.log, self.env = command, log, env
+        self.process: subprocess.Popen | None = None
+        self.killed = False
+        self.starts = 0
+
+    def start(self) -> None:
+        self.process = subprocess.Popen(self.command, stdout=self.log, stderr=subprocess.STDOUT,
+                                        env=self.env, start_new_session=True)
+        self.killed = False
+        self.starts += 1
+
+    def kill(self) -> None:
+        """SIGKILL: a crash, not a shutdown (nothing is handed back, no last log line)."""
+        if self.process is not None and self.process.poll() is None:
+            self.process.kill()
+            self.process.wait()
+        self.killed = True
+
+    def failed(self) -> bool:
+        return (self.process is not None and not self.killed
+                and self.process.poll() is not None and self.process.returncode != 0)
+
+
+class _ControllerKills:
+    """The session's part of the controller_kill fault (emulators/faults.py).
+
+    The rig owns simulation time: at the fault's start it writes `fault_start`
+    (fault controller_kill) to events.jsonl and holds its clock; the session,
+    following that file, kills the controller (SIGKILL) and tells the rig to
+    go on (`continue` on its control endpoint). At `restart_after_s` of
+    simulation time the rig writes `fault_end` and holds again; the session
+    starts a new controller and says `continue` once it has connected
+    (`pump_connected` in controller.jsonl), so the record does not depend on
+    how long a process takes to start.
+    """
+
+    def __init__(self, out_dir: Path, endpoints: Path, controller: _Controller, problems: list[str]):
+        self.events_path = out_dir / "events.jsonl"
+        self.log_path = out_dir / "controller.jsonl"
+        self.endpoints = endpoints
+        self.controller = controller
+        self.problems = problems
+        self._offset = 0
+        self._partial = b""
+        self._restart: dict | None = None     # waiting for the new controller to connect
+
+    def _new_events(self) -> list[dict]:
+        try:
+            with open(self.events_path, "rb") as f:
+                f.seek(self._offset)
+                data = f.read()
+        except FileNotFoundError:
+            return []
+        self._offset += len(data)
+        lines = (self._partial + data).split(b"\n")
+        self._partial = lines.pop()           # an incomplete last line waits for the rest
+        events = []
+        for line in lines:
+            try:
+                events.append(json.loads(line))
+            except ValueError:
+                continue
+        return events
+
+    def _connections(self) -> int:
+        try:
+            return self.log_path.read_bytes().count(b'"kind":"pump_connected"')
+        except FileNotFoundError:
+            return 0
+
+    def _continue(self, why: str) -> None:
+        from emulators.faults import send_control
+        try:
+            address = json.loads(self.endpoints.read_text())["control"]
+            send_control(address, {"command": "continue"})
+        except (OSError, ValueError, KeyError) as error:
+            self.problems.append(f"could not tell the rig to go on after {why}: {error}")
+
+    def follow(self) -> None:
+        for event in self._new_events():
+            if event.get("fault") != "controller_kill":
+                continue
+            if event.get("kind") == "fault_start":
+                self.controller.kill()
+                _append_event(self.events_path.parent, "controller_killed", t_s=event.get("t_s"),
+                              id=event.get("id"))
+                self._continue("the controller kill")
+            elif event.get("kind") == "fault_end" and "ended_by" not in event:
+                before = self._connections()
+                self.controller.start()
+                self._restart = {"t_s": event.get("t_s"), "id": event.get("id"), "before": before,
+                                 "deadline": time.monotonic() + STARTUP_LIMIT_S}
+        restart = self._restart
+        if restart is None:
+            return
+        connected = self._connections() > restart["before"]
+        exited = self.controller.process.poll() is not None
+        late = time.monotonic() > restart["deadline"]
+        if connected or exited or late:
+            self._restart = None
+            if not connected:
+                self.problems.append(f"the restarted controller did not connect ("
+                                     f"{'it exited' if exited else 'time limit'}); see controller.stderr.log")
+            _append_event(self.events_path.parent, "controller_restarted", t_s=restart["t_s"],
+                          id=restart["id"], connected=connected)
+            self._continue("the controller restart")
+
+
 def run_session(scenario: Scenario, out_dir: Path, wall_limit_s: float | None = None,
                 plots: bool = True) -> SessionResult:
     """Run one scenario through the processes; always leave a readable record."""
@@ -101,20 +213,22 @@ def run_session(scenario: Scenario, out_dir: Path, wall_limit_s: float | None = 
     with open(out_dir / "rig.log", "w") as rig_log, open(out_dir / "controller.stderr.log", "w") as ctl_log:
         rig = subprocess.Popen(rig_command(scenario, scenario_path, out_dir, endpoints, run_dir), stdout=rig_log,
                                stderr=subprocess.STDOUT, env=env, start_new_session=True)
-        controller = subprocess.Popen(controller_command(scenario, endpoints, out_dir / "controller.jsonl"),
-                                      stdout=ctl_log, stderr=subprocess.STDOUT, env=env,
-                                      start_new_session=True)
+        controller = _Controller(controller_command(scenario, endpoints, out_dir / "controller.jsonl"),
+                                 ctl_log, env)
+        controller.start()
+        kills = _ControllerKills(out_dir, endpoints, controller, problems)
         try:
             while rig.poll() is None:
-                if controller.poll() is not None and controller.returncode != 0:
+                if controller.failed():
                     status = "controller failed"
-                    problems.append(f"the controller exited with status {controller.returncode} "
+                    problems.append(f"the controller exited with status {controller.process.returncode} "
                                     f"(see controller.stderr.log)")
                     break
                 if time.monotonic() - start > wall_limit_s:
                     status = "timed out"
                     problems.append(f"the session did not end within {wall_limit_s:.0f} s of wall time")
                     break
+                kills.follow()
                 time.sleep(0.05)
         except KeyboardInterrupt:
             status = "interrupted"
@@ -124,11 +238,12 @@ def run_session(scenario: Scenario, out_dir: Path, wall_limit_s: float | None = 
             status = "rig failed"
             problems.append(f"the rig exited with status {rig_status} (see rig.log)")
         # The controller notices the rig has gone; give it a moment to log that.
-        try:
-            controller.wait(3.0)
-        except subprocess.TimeoutExpired:
-            pass
-        _stop(controller)
+        if controller.process is not None:
+            try:
+                controller.process.wait(3.0)
+            except subprocess.TimeoutExpired:
+                pass
+            _stop(controller.process)
     wall_s = time.monotonic() - start
     _append_event(out_dir, "session_end", status=status, wall_s=round(wall_s, 3), problems=problems)
     result = SessionResult(out_dir, status, wall_s, problems=problems)
