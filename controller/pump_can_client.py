@@ -324,7 +324,7 @@ class CanopenPumpClient:
         info = self._require_ready()
         if not (isinstance(rate_mg_min, (int, float)) and math.isfinite(rate_mg_min) and rate_mg_min >= 0):
             raise ValueError(f"rate_mg_min: must be a finite number >= 0, got {rate_mg_min!r}")
-        raw = pp.rate_ml_h_to_wire(info.mg_min_to_ml_h(rate_mg_min))
+        raw = pp.setpoint_wire(info.mg_min_to_ml_h(rate_mg_min), info.rate_min_ml_h)
         word = 0
         status = self.status
         if status is None or not status.infusing:
@@ -471,7 +471,8 @@ class CanopenPumpClient:
         if len(pdo.data) * 8 < pdo.length:
             self.stats["tpdo_malformed"] += 1
             return
-        values = {var.index: var.raw for var in pdo.map}
+        # var.raw is this value, but it formats a debug text on every read (3 TPDOs a SYNC)
+        values = {var.index: var.od.decode_raw(var.data) for var in pdo.map}
         with self._lock:
             self._tpdo[number] = (self._sync_count, values)
             self._lock.notify_all()

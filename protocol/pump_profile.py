@@ -255,6 +255,13 @@ def setpoint_acceptable(setpoint_raw: int, rate_min_raw: int, rate_max_raw: int)
     return setpoint_raw == 0 or rate_min_raw <= setpoint_raw <= rate_max_raw
 
 
+def setpoint_wire(rate_ml_h: float, rate_min_ml_h: float) -> int:
+    """The setpoint a master sends for rate_ml_h: in wire units, and 0 (no flow)
+    where the rate is below the pump's minimum, which the pump would refuse."""
+    raw = rate_ml_h_to_wire(rate_ml_h)
+    return 0 if raw < rate_ml_h_to_wire(rate_min_ml_h) else raw
+
+
 def rising_edges(previous_word: int, word: int) -> Command:
     """The command bits that went 0 -> 1; reserved bits are ignored."""
     return Command(word & ~previous_word & ~COMMAND_RESERVED_MASK & 0xFFFF)

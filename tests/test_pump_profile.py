@@ -439,3 +439,10 @@ def test_open_can_socketcand_with_nobody_listening_fails_fast():
     with pytest.raises(LinkError, match=f"127.0.0.1:{port}"):
         open_can({"interface": "socketcand", "host": "127.0.0.1", "port": port, "channel": "can0"})
     assert time.monotonic() - started < 3.0
+
+
+def test_a_master_sends_no_flow_below_the_pump_minimum_rather_than_a_refused_setpoint():
+    assert pp.setpoint_wire(0.06, 0.1) == 0            # would be refused: below the minimum
+    assert pp.setpoint_wire(0.1, 0.1) == 10
+    assert pp.setpoint_wire(120.004, 0.1) == 12000
+    assert all(pp.setpoint_acceptable(pp.setpoint_wire(r / 1000, 0.1), 10, 120000) for r in range(0, 1000))

@@ -51,6 +51,7 @@ def test_a_short_session_leaves_a_complete_record(tmp_path, face, bis_mode):
     for column in ("bis_true", "bis_measured", "rate_mg_min"):
         assert column in trend
     assert trend["rate_mg_min"].max() > 10 and trend["bis_true"][-1] < trend["bis_true"][0] - 20
+    assert not any(trend["alarms"]), set(trend["alarms"])   # no setpoint refused, no alarm
     log = [json.loads(line) for line in (out / "controller.jsonl").read_text().splitlines()]
     kinds = {entry["kind"] for entry in log}
     assert {"sample", "decision", "command"} <= kinds

@@ -20,12 +20,14 @@ from tools.scenario import Scenario
 ASENA_RATE_MIN_ML_H = 0.1    # the Asena wire refuses lower rates: the host sends INF_STOP
 
 
-def wire_rate_ml_h(rate_mg_min: float, concentration_mg_ml: float, face: str) -> float:
-    """The rate in ml/h as the driver puts it on the pump's wire (same rounding)."""
+def wire_rate_ml_h(rate_mg_min: float, concentration_mg_ml: float, face: str,
+                   rate_min_ml_h: float) -> float:
+    """The rate in ml/h as the driver puts it on the pump's wire (same rounding; the
+    Asena host sends INF_STOP below the minimum, the CANopen master a setpoint of 0)."""
     rate_ml_h = rate_mg_min * 60.0 / concentration_mg_ml
     if face == "serial":
         return float(asena.format_decimal(rate_ml_h, asena.RATE_DECIMALS))
-    return pump_profile.wire_to_rate_ml_h(pump_profile.rate_ml_h_to_wire(rate_ml_h))
+    return pump_profile.wire_to_rate_ml_h(pump_profile.setpoint_wire(rate_ml_h, rate_min_ml_h))
 
 
 def bis_on_wire(bis: float) -> float:
@@ -50,7 +52,8 @@ def run_inprocess(scenario: Scenario) -> list[dict]:
         reading = monitor.update(sample)
         if k % sample_period == 0 and reading.bis is not None:
             rate_mg_min = algorithm.update(bis_on_wire(reading.bis), t_s)
-            rate_ml_h = wire_rate_ml_h(rate_mg_min, concentration, scenario.pump.face)
+            rate_ml_h = wire_rate_ml_h(rate_mg_min, concentration, scenario.pump.face,
+                                       config.pump.rate_min_ml_h)
             try:
                 if scenario.pump.face == "serial" and rate_ml_h < ASENA_RATE_MIN_ML_H:
                     pump.stop()
