@@ -23,8 +23,10 @@ COMMAND_MODULES = [
     "tools.cmd_rig",
     "tools.cmd_daemons",
     "tools.cmd_session",
-    "tools.cmd_controller",
+    "tools.cmd_study",
+    "tools.cmd_report",
     "tools.cmd_conformance",
+    "tools.cmd_controller",
     "tools.cmd_fault",
 ]
 
