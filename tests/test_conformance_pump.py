@@ -35,7 +35,7 @@ from protocol import pump_profile as pp
 from protocol.links import open_can
 from tools import cli
 from tools.conformance import (
-    SUITE_MODULES, ClauseContext, Suite, SuiteUnavailable, Target, get_suite, not_applicable, passed,
+    ClauseContext, Suite, Target, get_suite, not_applicable, passed,
     run_suite, spec_sections,
 )
 from tools.conformance import pump_can, pump_serial
@@ -485,12 +485,6 @@ def test_every_clause_cites_an_existing_spec_section(suite_name):
         assert c.spec_ref.endswith(sections[number])
 
 
-def test_bis_suite_is_reserved():
-    assert "bis" in SUITE_MODULES
-    with pytest.raises(SuiteUnavailable, match="not yet available"):
-        get_suite("bis")
-
-
 def _cli(capsys, *argv):
     status = cli.main(["conformance", *argv])
     captured = capsys.readouterr()
@@ -504,7 +498,6 @@ def test_cli_list_needs_no_device(capsys):
 
 
 @pytest.mark.parametrize("argv, message", [
-    (("bis", "--port", "/dev/null"), "not yet available"),
     (("pump-serial",), "exactly one of --endpoints"),
     (("pump-serial", "--port", "/a", "--can", "{}"), "exactly one of"),
     (("pump-can", "--port", "/dev/ttyS0"), "pump-can is a CAN device"),

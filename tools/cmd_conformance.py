@@ -46,6 +46,8 @@ def register(subparsers) -> None:
                         help="CAN: the node id whose heartbeat the tester produces (default 1)")
     parser.add_argument("--sync-period", type=float, metavar="S", default=1.0,
                         help="CAN: period of the tester's own SYNC when none is on the bus (default 1.0)")
+    parser.add_argument("--bis-mode", choices=("binary", "ascii"),
+                        help="bis: the monitor's serial mode (default: from the endpoints)")
     parser.error = _one_line_error(parser.prog)
     parser.set_defaults(func=run)
 
@@ -97,6 +99,8 @@ def _target(args) -> Target:
         raise UsageError(f"--eds {args.eds}: no such file")
     options = {"max_wait_s": args.max_wait, "master_node_id": args.master_node_id,
                "sync_period_s": args.sync_period}
+    if args.bis_mode:
+        options["bis_mode"] = args.bis_mode
     return Target(endpoints=endpoints, port=args.port, can=can, node_id=args.node_id, eds=args.eds,
                   speed=args.speed, options=options)
 

@@ -43,11 +43,7 @@ TABLE_EVIDENCE_CHARS = 240
 SUITE_MODULES: dict[str, str | None] = {
     "pump-serial": "tools.conformance.pump_serial",
     "pump-can": "tools.conformance.pump_can",
-    # RESERVED for the BIS monitor suite (another engineer): write
-    # tools/conformance/bis.py exposing SUITE = Suite("bis", ...) and replace
-    # None by "tools.conformance.bis". Until then `hil conformance bis` says
-    # "not yet available".
-    "bis": None,
+    "bis": "tools.conformance.bis",
 }
 
 _CLAUSE_ID = re.compile(r"[A-Z][A-Z0-9]*-(\d+)\.(\d+)")
