@@ -556,6 +556,12 @@ def _faults_section(records: list[SessionRecord]) -> list[str]:
     return lines
 
 
+def _stuck_note(groups: dict) -> str:
+    """The footnote for the * mark, only where some session is marked."""
+    stuck = any(r.stuck for g in groups.values() for r in g.records.values())
+    return " " + STUCK_NOTE if stuck else ""
+
+
 def _table2_section(groups: dict) -> list[str]:
     lines = ["## Table 2: the figures of merit beside the paper's", "",
              "Per phase and noise setting, for each controller: mean ± standard deviation over "
@@ -564,7 +570,7 @@ def _table2_section(groups: dict) -> list[str]:
              "saying which phase or noise setting it summarises (it stands in its induction "
              "section), and its PID and event-based PID columns are other papers' results on their "
              "own setups (Padula 2017, Merigo 2017), so the same published row is repeated beside "
-             "each of our tables for reference only. " + STUCK_NOTE, ""]
+             "each of our tables for reference only." + _stuck_note(groups), ""]
     header = "| controller | statistic | " + " | ".join(_units(m) for m in TABLE2_METRICS) + " |"
     rule = "|---|---|" + "---|" * len(TABLE2_METRICS)
     for phase in PHASES:
@@ -597,7 +603,7 @@ def _induction_section(groups: dict) -> list[str]:
              "enters and stays in 45-55 and 40-60 to the window's end; US: undershoot below 45 "
              "(45 - nadir, or 0). Times in s from the start of the induction; \"never\" counts "
              "the patients for whom it did not happen within the window (the mean is over the "
-             "others; the worst case is then \"never\"). " + STUCK_NOTE, ""]
+             "others; the worst case is then \"never\")." + _stuck_note(groups), ""]
     header = "| controller | statistic | " + " | ".join(_units(m) for m in INDUCTION_METRICS) + " |"
     rule = "|---|---|" + "---|" * len(INDUCTION_METRICS)
     for noise in NOISE:
