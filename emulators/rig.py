@@ -213,8 +213,9 @@ def trend_row(phase: str, sample, reading, pump: SyringePump, rate_mg_min: float
 
 class TickLog:
     """ticks.csv: per tick k, the wall-clock times (time.time(), the clock of the
-    controller's log `wall_s`) when the tick started, its BIS sample was written,
-    and the cycle's rate command reached the pump face (empty: none). Buffered,
+    controller's log `wall_s`) when the tick started, its BIS sample went to the port
+    (stamped as the write begins: a host may read it before the write returns), and
+    the cycle's rate command reached the pump face (empty: none). Buffered,
     not flushed per row: a benchmark record, kept out of the loop's cost."""
 
     def __init__(self, path: Path):
@@ -225,8 +226,8 @@ class TickLog:
     def begin(self, k: int) -> None:
         self.k, self.start_s, self.bis_s, self.command_s = k, time.time(), None, None
 
-    def sample_written(self) -> None:
-        self.bis_s = time.time()
+    def sample_written(self, wall_s: float) -> None:
+        self.bis_s = wall_s
 
     def command_received(self) -> None:
         if self.command_s is None:
@@ -409,9 +410,10 @@ class Rig:
                 sample = self.faults.measured(self._patient_sample(k))
                 reading = self.bis_model.update(sample)
                 self._command_seen = False
+                publish_wall_s = time.time() if self.tick_log is not None else 0.0
                 sample_sent = self.bis_face.publish(self.t_s, reading) if self.bis_face else False
                 if sample_sent and self.tick_log is not None:
-                    self.tick_log.sample_written()
+                    self.tick_log.sample_written(publish_wall_s)
                 if self.can_face is not None:
                     with self._tick_batch:
                         if k % TIME_PERIOD_TICKS == 0:
@@ -424,9 +426,10 @@ class Rig:
                 if self.can_face is not None:
                     self.can_face.apply_pending(self.t_s)
                 delivered = self.pump.tick(self.t_s, TS_S)
-                for alarm in delivered.alarms_raised:
+                # sorted: a frozenset's order changes with PYTHONHASHSEED, the record must not
+                for alarm in sorted(delivered.alarms_raised, key=lambda a: a.name):
                     self.event("alarm_raised", "pump", alarm=alarm.name)
-                for alarm in delivered.alarms_cleared:
+                for alarm in sorted(delivered.alarms_cleared, key=lambda a: a.name):
                     self.event("alarm_cleared", "pump", alarm=alarm.name)
                 rate_mg_min = delivered.mean_rate_ml_h * self.pump.config.concentration_mg_ml / 60.0
                 if swap_syringe_if_low(self.pump, cfg.swap_below_ml):

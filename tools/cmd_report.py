@@ -1,6 +1,7 @@
 """`hil report DIR`: rebuild a study's report.md and figures from its records alone."""
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 from tools.usage import UsageError
@@ -19,5 +20,17 @@ def run(args) -> int:
         raise UsageError(f"{folder}: no such folder")
     if not (folder / "sessions").is_dir() and not (folder / "study.json").exists():
         raise UsageError(f"{folder}: not a study folder (no sessions/ and no study.json)")
-    print(build_report(folder))
+    if _study_kind(folder) == "faults":
+        from tools.fault_study import build_fault_report
+        print(build_fault_report(folder))
+    else:
+        print(build_report(folder))
     return 0
+
+
+def _study_kind(folder: Path) -> str:
+    """"paper" or "faults", from study.json (a folder without one is a paper study)."""
+    try:
+        return json.loads((folder / "study.json").read_text()).get("study", "paper")
+    except (OSError, ValueError, AttributeError):
+        return "paper"

@@ -13,7 +13,7 @@ from pathlib import Path
 
 from tools.usage import UsageError
 
-STUDY_MODULES: list[str] = []   # e.g. "tools.cmd_study_faults" (hil study faults, to come)
+STUDY_MODULES: list[str] = ["tools.cmd_study_faults"]   # hil study faults
 
 
 def register(subparsers) -> None:

@@ -1,0 +1,602 @@
+"""The fault study (issue 7): every fault scenario against every controller on a
+set of patients, each a lockstep session through the bus; then report.md, built
+from the records alone, with the outcome written down for each fault checked.
+
+    scenarios = fault_study_scenarios(quick=False)     # files x controllers x patients
+    result = run_fault_study(scenarios, "studies/faults-x", jobs=2)
+    result.report                                      # studies/faults-x/report.md
+    build_fault_report("studies/faults-x")             # the same report.md, from the records
+
+The fault scenarios are tools/scenarios/faults/*.toml, one fault each, with its
+`[events.expect]` and comments on why that is the outcome to expect. They are
+not built-ins (`hil scenarios` does not list them); run one alone with
+`hil session tools/scenarios/faults/NAME.toml`.
+
+Choices, stated once:
+- A file's [patient] and [algorithm] are those of a single run; the study
+  replaces them: each file runs with every controller of CONTROLLERS (its
+  settings written out in full, the defaults of controller/) on every patient
+  of PATIENTS. The algorithm seed is derived from FAULT_STUDY_SEED and the
+  patient (tools.scenario.derive_seed), so the three controllers meet the
+  same fault on the same patient, and the same study gives the same records.
+- Session names: FAULT-ALGORITHM-pNN (FAULT is the file's name), e.g.
+  `occlusion-pid-p09`.
+- --quick: QUICK_FAULTS on patient 13 with the three controllers, for the
+  tests (under a minute with 2 jobs); the expectations are the same files'.
+- The study is run by tools/study.py's run_study (parallel sessions, progress
+  line, study.json); the report is this module's build_fault_report (it
+  replaces the paper study's report.md that run_study writes).
+- Exit status of `hil study faults`: 0 when every session ran and left its
+  record, whatever the expectations say (a study reports; the tests,
+  tests/test_fault_study.py, are what CI fails on); 1 if a session did not
+  complete; with --strict, 1 also when an expectation failed.
+
+How each observation is measured is tools/faults_check.py's (detection,
+decisions, pump state, recovery, alarms, record complete); this module adds
+BIS and rate during the fault and after it (FaultOutcome has neither):
+  during: [t0, t1) for a fault with a duration, [t0, t0 + ONE_OFF_SPAN_S) for a
+          one-off (syringe_empty, syringe_volume) or a controller_kill's t1;
+  after:  [t1, t1 + AFTER_SPAN_S), cut at the session's end;
+BIS is the patient's (bis_true: the measured one is missing while the sensor
+is off), rate the pump's delivered rate (rate_mg_min).
+"""
+from __future__ import annotations
+
+import json
+import math
+import re
+import shutil
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from tools.faults_check import CheckResult, FaultOutcome, check_outcome, fault_outcomes
+from tools.records import read_trend
+from tools.scenario import (AlgorithmSpec, PatientSpec, Scenario, ScenarioError, derive_seed,
+                            load_scenario, parse_scenario)
+from tools.study import default_settings, run_study
+
+FAULTS_DIR = Path(__file__).parent / "scenarios" / "faults"
+FAULT_STUDY_SEED = 7
+CONTROLLERS = ("amcnfc", "pid", "event-pid")
+CONTROLLER_LABELS = {"amcnfc": "AMCNFC", "pid": "PID", "event-pid": "event-PID"}
+PATIENTS = (13, 9)                 # the nominal patient and the paper's most sensitive one
+QUICK_FAULTS = ("sensor-off", "can-frame-loss", "occlusion")
+QUICK_PATIENTS = (13,)
+ONE_OFF_SPAN_S = 30.0
+AFTER_SPAN_S = 60.0
+CHECK_ORDER = ("detected_by", "within_s", "decision", "pump_state", "alarms", "recovered_within_s",
+               "record_complete")
+CHECK_LABELS = {"detected_by": "detected by", "within_s": "within", "decision": "decision",
+                "pump_state": "pump", "alarms": "alarms", "recovered_within_s": "recovery",
+                "record_complete": "record"}
+
+
+# --- the sessions ---------------------------------------------------------------------
+
+def fault_scenario_files(folder: str | Path | None = None) -> list[Path]:
+    """The fault scenarios (*.toml) of a folder, by name (default tools/scenarios/faults)."""
+    folder = Path(folder) if folder is not None else FAULTS_DIR
+    return sorted(folder.glob("*.toml"))
+
+
+def load_fault_scenario(path: str | Path) -> Scenario:
+    """A fault scenario file: one event or more, each with its `[events.expect]`.
+    ScenarioError names the file and what is wrong."""
+    scenario = load_scenario(path)
+    if not scenario.events:
+        raise ScenarioError(f"{path}: a fault scenario needs at least one [[events]]")
+    for i, event in enumerate(scenario.events):
+        if event.expect is None:
+            raise ScenarioError(f"{path}: events[{i}] ({event.kind}) has no [events.expect]: "
+                                f"the fault study checks the outcome written down for each fault")
+    return scenario
+
+
+def study_session(base: Scenario, fault: str, algorithm: str, patient: int) -> Scenario:
+    """One session: a fault scenario with the study's controller and patient."""
+    return replace(
+        base, name=f"{fault}-{algorithm}-p{patient:02d}",
+        description=f"{base.description} ({CONTROLLER_LABELS[algorithm]}, patient {patient})",
+        patient=PatientSpec(table=patient),
+        algorithm=AlgorithmSpec(name=algorithm,
+                                seed=derive_seed(FAULT_STUDY_SEED, f"algorithm/p{patient:02d}"),
+                                settings=default_settings(algorithm)),
+        source=base.source)
+
+
+def fault_study_scenarios(quick: bool = False, folder: str | Path | None = None,
+                          controllers=CONTROLLERS, patients=None) -> list[Scenario]:
+    """Every fault scenario x controller x patient, in report order (fault, controller,
+    patient). quick: QUICK_FAULTS on QUICK_PATIENTS (those of the folder's files; all its
+    files when it holds none of them)."""
+    files = fault_scenario_files(folder)
+    if not files:
+        raise ScenarioError(f"{folder or FAULTS_DIR}: no fault scenarios (*.toml)")
+    if quick:
+        chosen = [p for p in files if p.stem in QUICK_FAULTS]
+        files = chosen or files
+    patients = patients if patients is not None else (QUICK_PATIENTS if quick else PATIENTS)
+    out = []
+    for path in files:
+        base = load_fault_scenario(path)
+        for algorithm in controllers:
+            for patient in patients:
+                out.append(study_session(base, path.stem, algorithm, patient))
+    return out
+
+
+@dataclass
+class FaultStudyResult:
+    out_dir: Path
+    report: Path
+    wall_s: float
+    sessions: list[dict]           # study.json's entries
+    summary: "Summary"
+
+    @property
+    def failed_sessions(self) -> list[dict]:
+        return [s for s in self.sessions if s["status"] != "completed"]
+
+
+def run_fault_study(scenarios: list[Scenario], out_dir: str | Path, jobs: int | None = None,
+                    progress: bool = True, quick: bool = False, stream=None) -> FaultStudyResult:
+    """Run the sessions with tools/study.py's runner (parallel, progress, study.json),
+    then write report.md from the records. Ctrl-C: the report of what ran, then
+    KeyboardInterrupt again (run_study records the sessions not run)."""
+    out_dir = Path(out_dir)
+    try:
+        result = run_study(scenarios, out_dir, jobs=jobs, progress=progress, runner="bus",
+                           session_plots=False, study="faults", quick=quick, stream=stream)
+    finally:
+        # run_study wrote the paper study's report and figures: this study's report replaces them.
+        shutil.rmtree(out_dir / "figures", ignore_errors=True)
+        info, rows = load_fault_study(out_dir)
+        report = write_fault_report(out_dir, info, rows)
+    return FaultStudyResult(out_dir, report, result.wall_s, result.sessions, summarize_study(rows))
+
+
+# --- reading a study's records --------------------------------------------------------
+
+@dataclass
+class Window:
+    start_s: float
+    end_s: float
+    bis_min: float | None = None
+    bis_max: float | None = None
+    rate_mean_mg_min: float | None = None
+    rate_min_mg_min: float | None = None
+    rate_max_mg_min: float | None = None
+
+
+@dataclass
+class FaultRow:
+    """One fault of one session: what happened and what was checked."""
+
+    session: str
+    fault: str                     # the scenario file's name (FAULT of FAULT-ALGORITHM-pNN)
+    algorithm: str
+    patient: int | None
+    status: str                    # the session's: completed, failed, ...
+    event_index: int
+    event_kind: str
+    outcome: FaultOutcome | None
+    during: Window | None
+    after: Window | None
+    checks: list[CheckResult]
+    problems: list[str]
+
+    @property
+    def passed(self) -> int:
+        return sum(c.passed for c in self.checks)
+
+    @property
+    def failed(self) -> list[CheckResult]:
+        return [c for c in self.checks if not c.passed]
+
+
+def _session_status(folder: Path, entry: dict | None) -> tuple[str, list[str]]:
+    if entry is not None:
+        return str(entry.get("status", "unknown")), [str(p) for p in entry.get("problems", [])]
+    end = None
+    try:
+        for line in (folder / "events.jsonl").read_text().splitlines():
+            try:
+                record = json.loads(line)
+            except ValueError:
+                continue
+            if record.get("kind") == "session_end":
+                end = record
+    except OSError:
+        pass
+    if end is None:
+        return "unknown", ["no session_end in events.jsonl"]
+    return str(end.get("status", "unknown")), [str(p) for p in end.get("problems", [])]
+
+
+def _split_name(name: str, scenario: Scenario | None) -> tuple[str, str, int | None]:
+    if scenario is not None:
+        algorithm = scenario.algorithm.name
+        patient = scenario.patient.table
+        suffix = f"-{algorithm}-p{patient:02d}" if patient is not None else f"-{algorithm}"
+        fault = name[:-len(suffix)] if name.endswith(suffix) else name
+        return fault, algorithm, patient
+    return name, "?", None
+
+
+def _window(trend: dict, start_s: float, end_s: float) -> Window:
+    w = Window(start_s, end_s)
+    t = trend.get("t_s")
+    if t is None or end_s <= start_s:
+        return w
+    mask = (t >= start_s) & (t < end_s)
+    bis = trend.get("bis_true")
+    rate = trend.get("rate_mg_min")
+    if bis is not None:
+        values = bis[mask]
+        values = values[np.isfinite(values)]
+        if values.size:
+            w.bis_min, w.bis_max = float(values.min()), float(values.max())
+    if rate is not None:
+        values = rate[mask]
+        values = values[np.isfinite(values)]
+        if values.size:
+            w.rate_mean_mg_min = float(values.mean())
+            w.rate_min_mg_min, w.rate_max_mg_min = float(values.min()), float(values.max())
+    return w
+
+
+def _fault_span(scenario: Scenario, outcome: FaultOutcome) -> tuple[float, float]:
+    event = scenario.events[outcome.index]
+    t0 = outcome.started_t_s if outcome.started_t_s is not None else event.t_s
+    t1 = outcome.ended_t_s
+    if t1 is None:
+        t1 = event.end_s if event.end_s is not None else t0
+    if t1 <= t0:
+        t1 = t0 + ONE_OFF_SPAN_S
+    return t0, t1
+
+
+def load_session_rows(name: str, folder: Path | None, entry: dict | None) -> list[FaultRow]:
+    """One FaultRow per fault event of a session's record (one row saying what is
+    missing when the record cannot be read)."""
+    scenario, problems = None, []
+    if folder is not None:
+        try:
+            scenario = parse_scenario((folder / "scenario.toml").read_text(encoding="utf-8"),
+                                      source=str(folder / "scenario.toml"))
+        except (OSError, ScenarioError) as error:
+            problems.append(f"scenario.toml: {error}")
+    status, session_problems = _session_status(folder, entry) if folder is not None else (
+        str((entry or {}).get("status", "unknown")), ["no session folder"])
+    problems = session_problems + problems
+    fault, algorithm, patient = _split_name(name, scenario)
+    if scenario is None or not scenario.events:
+        return [FaultRow(name, fault, algorithm, patient, status, 0, "?", None, None, None, [],
+                         problems or ["the scenario has no fault"])]
+    outcomes = fault_outcomes(scenario, folder)
+    try:
+        trend = read_trend(folder / "trend.csv")
+    except (OSError, ValueError):
+        trend = {}      # the outcomes say the record is incomplete
+    rows = []
+    for outcome in outcomes:
+        event = scenario.events[outcome.index]
+        t0, t1 = _fault_span(scenario, outcome)
+        during = _window(trend, t0, t1)
+        after = _window(trend, t1, min(t1 + AFTER_SPAN_S, scenario.duration_s))
+        checks = check_outcome(event, outcome) if event.expect is not None else []
+        rows.append(FaultRow(name, fault, algorithm, patient, status, outcome.index, event.kind,
+                             outcome, during, after, checks, list(problems)))
+    return rows
+
+
+def load_fault_study(study_dir: str | Path) -> tuple[dict, list[FaultRow]]:
+    """study.json (or {}) and the rows of every session (folders and study.json
+    entries), in report order: fault, controller (CONTROLLERS order), patient."""
+    study_dir = Path(study_dir)
+    info = {}
+    try:
+        info = json.loads((study_dir / "study.json").read_text())
+    except FileNotFoundError:
+        pass
+    except (OSError, ValueError) as error:
+        info = {"error": f"study.json unreadable: {error}"}
+    entries = {e.get("name"): e for e in info.get("sessions", []) if isinstance(e, dict)}
+    sessions = study_dir / "sessions"
+    folders = {p.name: p for p in sessions.iterdir() if p.is_dir()} if sessions.is_dir() else {}
+    rows = []
+    for name in sorted(set(folders) | set(entries)):
+        rows += load_session_rows(name, folders.get(name), entries.get(name))
+    order = {a: i for i, a in enumerate(CONTROLLERS)}
+    patient_order = {p: i for i, p in enumerate(PATIENTS)}
+    rows.sort(key=lambda r: (r.fault, order.get(r.algorithm, len(order)), r.algorithm,
+                             patient_order.get(r.patient, len(patient_order)), r.patient or 0,
+                             r.event_index))
+    return info, rows
+
+
+# --- the summary ----------------------------------------------------------------------
+
+@dataclass
+class Summary:
+    sessions: int
+    incomplete_sessions: list[str]
+    checks: int
+    passed: int
+    failed: list[tuple[FaultRow, CheckResult]]
+
+    @property
+    def ok(self) -> bool:
+        return not self.failed and not self.incomplete_sessions
+
+
+def summarize_study(rows: list[FaultRow]) -> Summary:
+    sessions = sorted({r.session for r in rows})
+    incomplete = sorted({r.session for r in rows if r.status != "completed" or r.outcome is None})
+    checks = [c for r in rows for c in r.checks]
+    failed = [(r, c) for r in rows for c in r.failed]
+    return Summary(len(sessions), incomplete, len(checks), len(checks) - len(failed), failed)
+
+
+# --- the report -----------------------------------------------------------------------
+
+def build_fault_report(study_dir: str | Path) -> Path:
+    """Write study_dir/report.md from the records alone (sessions/*/scenario.toml,
+    trend.csv, events.jsonl, controller.jsonl, and study.json); return its path.
+    The same records give the same report, byte for byte."""
+    study_dir = Path(study_dir)
+    info, rows = load_fault_study(study_dir)
+    return write_fault_report(study_dir, info, rows)
+
+
+def write_fault_report(study_dir: Path, info: dict, rows: list[FaultRow]) -> Path:
+    """report.md from what load_fault_study read."""
+    summary = summarize_study(rows)
+    lines = ["# Fault study: each fault against each controller", "",
+             "Each fault of tools/scenarios/faults/ (one file each, with the outcome expected of it "
+             "and why) is injected into a lockstep session through the bus, once per controller and "
+             "patient. Everything below is computed from the study's records alone by "
+             "tools/fault_study.py (`build_fault_report`): each session's `scenario.toml` (the fault "
+             "and its `[events.expect]`), `trend.csv`, `events.jsonl`, `controller.jsonl`, and "
+             "`study.json`; how each observation is measured is tools/faults_check.py's.", ""]
+    if info.get("quick"):
+        lines += ["**Quick study** (`--quick`): a few faults on one patient, for the tests.", ""]
+    lines += _summary_section(rows, summary)
+    lines += _reading_section()
+    by_fault: dict[str, list[FaultRow]] = {}
+    for row in rows:
+        by_fault.setdefault(row.fault, []).append(row)
+    for fault, fault_rows in by_fault.items():
+        lines += _fault_section(study_dir, fault, fault_rows)
+    lines += _run_section(info)
+    out = study_dir / "report.md"
+    out.write_text("\n".join(lines).rstrip("\n") + "\n", encoding="utf-8")
+    return out
+
+
+def _label(row: FaultRow) -> str:
+    return f"{CONTROLLER_LABELS.get(row.algorithm, row.algorithm)} p{'-' if row.patient is None else row.patient}"
+
+
+def _summary_section(rows: list[FaultRow], summary: Summary) -> list[str]:
+    faults = list(dict.fromkeys(r.fault for r in rows))
+    controllers = [c for c in CONTROLLERS if any(r.algorithm == c for r in rows)]
+    patients = sorted({r.patient for r in rows if r.patient is not None},
+                      key=lambda p: (PATIENTS.index(p) if p in PATIENTS else len(PATIENTS), p))
+    text = (f"{summary.sessions} sessions: {len(faults)} faults x {len(controllers)} controllers "
+            f"({', '.join(CONTROLLER_LABELS[c] for c in controllers)}) x patients "
+            f"{', '.join(str(p) for p in patients) or '-'}. "
+            f"**{summary.passed} of {summary.checks} expectations passed, {len(summary.failed)} failed.**")
+    if summary.incomplete_sessions:
+        text += (f" {len(summary.incomplete_sessions)} sessions did not complete: "
+                 + ", ".join(summary.incomplete_sessions) + ".")
+    lines = ["## Summary", "", text, "",
+             "| fault | kind | sessions | expectations | passed | failed | failed in |",
+             "|---|---|---|---|---|---|---|"]
+    for fault in faults:
+        fr = [r for r in rows if r.fault == fault]
+        checks = [c for r in fr for c in r.checks]
+        failed = [(r, c) for r in fr for c in r.failed]
+        where: dict[str, list[str]] = {}
+        for r, c in failed:
+            where.setdefault(CHECK_LABELS.get(c.check, c.check), []).append(_label(r))
+        kinds = ", ".join(dict.fromkeys(r.event_kind for r in fr))
+        lines.append(f"| [{fault}](#{fault}) | {kinds} | {len({r.session for r in fr})} | {len(checks)} | "
+                     f"{len(checks) - len(failed)} | {len(failed)} | "
+                     + ("; ".join(f"{k}: {', '.join(v)}" for k, v in where.items()) or "-") + " |")
+    lines += ["", "### Failed expectations", ""]
+    if not summary.failed:
+        lines += ["None.", ""]
+    else:
+        lines += [f"- {r.session}: {_fail_text(c)}" for r, c in summary.failed] + [""]
+    if summary.incomplete_sessions:
+        lines += ["### Sessions that did not complete", ""]
+        seen = set()
+        for r in rows:
+            if r.session in summary.incomplete_sessions and r.session not in seen:
+                seen.add(r.session)
+                lines.append(f"- {r.session}: {r.status}" + (f" ({'; '.join(r.problems)})" if r.problems else ""))
+        lines.append("")
+    return lines
+
+
+def _reading_section() -> list[str]:
+    return ["## How to read the tables", "",
+            "- **detected by**: who gave the first sign of the fault and what it was (the controller: "
+            "a sample not fed, a supervisor change, a non-routine decision, a failed exchange; the "
+            "pump: an alarm it raised), with the other detector's delay after it; **after s**: the "
+            "first sign's delay from the fault's start.",
+            "- **decisions**: the supervisor's non-routine decisions during the fault, in order "
+            "(none: it fed the algorithm and rode through).",
+            "- **BIS**: the patient's (the measured one is missing while the sensor is off), min–max; "
+            "**rate**: delivered, mean (min–max) in mg/min. **during**: the fault's span (a one-off "
+            f"fault: its first {ONE_OFF_SPAN_S:g} s); **after**: the {AFTER_SPAN_S:g} s after it.",
+            "- **recovered s**: from the fault's end to the first tick at which the supervisor fed the "
+            "algorithm and the pump delivered the rate decided (not: not within the session).",
+            "- **alarms**: raised by the pump from the start of the fault to 30 s after its end.",
+            "- The second table checks each expectation written in the scenario: PASS, or FAIL with "
+            "what was observed.", ""]
+
+
+def _fail_text(c: CheckResult) -> str:
+    text = (f"{c.check} expected {_value(c.expected)}, observed {_value(c.observed)}"
+            + (f" ({c.detail})" if c.detail else ""))
+    return f"e{c.index} {c.kind}: {text}"
+
+
+def _value(value) -> str:
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(str(v) for v in value) + "]"
+    if isinstance(value, float):
+        return f"{value:g}"
+    return "none" if value is None else str(value)
+
+
+def _num(value: float | None) -> str:
+    if value is None or not math.isfinite(value):
+        return "-"
+    return f"{value:g}"
+
+
+def _span(low: float | None, high: float | None, fmt: str = ".0f") -> str:
+    if low is None or high is None:
+        return "-"
+    return f"{low:{fmt}}–{high:{fmt}}"
+
+
+def _rate(w: Window | None) -> str:
+    if w is None or w.rate_mean_mg_min is None:
+        return "-"
+    return f"{w.rate_mean_mg_min:.1f} ({_span(w.rate_min_mg_min, w.rate_max_mg_min, '.1f')})"
+
+
+def _bis(w: Window | None) -> str:
+    return "-" if w is None else _span(w.bis_min, w.bis_max)
+
+
+def expect_text(event) -> str:
+    """The expectation of a scenario event, in words."""
+    x = event.expect
+    if x is None:
+        return "nothing written down"
+    parts = []
+    if x.detected_by is not None:
+        parts.append(f"detected by the {x.detected_by}"
+                     + (f" within {x.within_s:g} s" if x.within_s is not None else ""))
+    elif x.within_s is not None:
+        parts.append(f"detected within {x.within_s:g} s")
+    if x.decision is not None:
+        parts.append("no decision but the routine ones" if x.decision == "none"
+                     else f"supervisor decision `{x.decision}`")
+    if x.pump_state is not None:
+        parts.append(f"pump {x.pump_state}")
+    if x.alarms is not None:
+        parts.append("pump alarms: " + (", ".join(x.alarms) if x.alarms else "none"))
+    if x.recovered_within_s is not None:
+        parts.append(f"normal control within {x.recovered_within_s:g} s of the end")
+    if x.record_complete is not None:
+        parts.append("record complete" if x.record_complete else "record incomplete")
+    return "; ".join(parts)
+
+
+def _fault_text(event) -> str:
+    params = ", ".join(f"{k} = {_value(v)}" for k, v in event.params)
+    return f"`{event.kind}` at {event.t_s:g} s" + (f" ({params})" if params else "")
+
+
+def _detected(outcome: FaultOutcome) -> tuple[str, str]:
+    if outcome.first_detector is None:
+        return "nobody", "-"
+    delay, what = outcome.detections[outcome.first_detector]
+    text = f"{outcome.first_detector}: {what}"
+    for other, (other_delay, other_what) in outcome.detections.items():
+        if other != outcome.first_detector:
+            text += f"; {other} +{other_delay - delay:g} s: {other_what}"
+    return text, f"{delay:g}"
+
+
+def _observed_line(row: FaultRow) -> str:
+    o = row.outcome
+    if o is None:
+        return (f"| {CONTROLLER_LABELS.get(row.algorithm, row.algorithm)} | {row.patient or '-'} | "
+                f"session {row.status}: {'; '.join(row.problems) or 'no record'} |" + " |" * 9)
+    detected, after = _detected(o)
+    record = "complete" if o.record_complete else "incomplete: " + "; ".join(o.record_problems)
+    if row.status != "completed":
+        record = f"session {row.status}; {record}"
+    cells = [CONTROLLER_LABELS.get(row.algorithm, row.algorithm), str(row.patient or "-"), detected, after,
+             ", ".join(o.decisions) or "none", _bis(row.during), _bis(row.after), _rate(row.during),
+             _rate(row.after), "not" if o.recovered_s is None else _num(o.recovered_s),
+             ", ".join(o.alarms) or "none", record]
+    return "| " + " | ".join(cells) + " |"
+
+
+def _checked_line(row: FaultRow, checks: list[str]) -> str:
+    cells = [CONTROLLER_LABELS.get(row.algorithm, row.algorithm), str(row.patient or "-")]
+    for check in checks:
+        found = [c for c in row.checks if c.check == check]
+        if not found:
+            cells.append("-" if row.outcome is None else "")
+        elif all(c.passed for c in found):
+            cells.append("PASS")
+        else:
+            bad = next(c for c in found if not c.passed)
+            cells.append(f"**FAIL**: observed {_value(bad.observed)}" + (f" ({bad.detail})" if bad.detail else ""))
+    return "| " + " | ".join(cells) + " |"
+
+
+def _fault_section(study_dir: Path, fault: str, rows: list[FaultRow]) -> list[str]:
+    lines = [f"## {fault}", ""]
+    first = next((r for r in rows if r.outcome is not None), None)
+    scenario = None
+    if first is not None:
+        try:
+            scenario = parse_scenario((study_dir / "sessions" / first.session / "scenario.toml")
+                                      .read_text(encoding="utf-8"))
+        except (OSError, ScenarioError):
+            scenario = None
+    if scenario is not None:
+        what = re.sub(r" \([^()]*, patient \d+\)$", "", scenario.description)  # study_session's suffix
+        lines += [f"{what}. {scenario.pump.face.upper() if scenario.pump.face == 'can' else 'Asena'} "
+                  f"pump, {scenario.bis.mode} BIS, lockstep; {scenario.induction_s:g} s lead-in, "
+                  f"{scenario.duration_s:g} s in all.", ""]
+        for i, event in enumerate(scenario.events):
+            lines.append(f"- e{i}: {_fault_text(event)}" + (f": {event.note}" if event.note else "") + ".")
+            lines.append(f"  **Expected**: {expect_text(event)}.")
+        lines.append("")
+    checks = [c for c in CHECK_ORDER if any(x.check == c for r in rows for x in r.checks)]
+    for index in sorted({r.event_index for r in rows}):
+        these = [r for r in rows if r.event_index == index]
+        suffix = f" (e{index})" if len({r.event_index for r in rows}) > 1 else ""
+        header = ["controller", "patient", "detected by (first sign)", "after s", "decisions",
+                  "BIS during", "BIS after", "rate during", "rate after", "recovered s", "alarms", "record"]
+        lines += [f"Observed{suffix}:", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+        lines += [_observed_line(r) for r in these] + [""]
+        if checks:
+            header = ["controller", "patient"] + [CHECK_LABELS[c] for c in checks]
+            lines += [f"Checked{suffix}:", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+            lines += [_checked_line(r, checks) for r in these] + [""]
+    return lines
+
+
+def _run_section(info: dict) -> list[str]:
+    lines = ["## The run", ""]
+    if not info:
+        return lines + ["No study.json: the sessions were read from sessions/ alone.", ""]
+    machine = info.get("machine", {})
+    wall = info.get("wall_s")
+    walls = [s["wall_s"] for s in info.get("sessions", []) if isinstance(s.get("wall_s"), (int, float))]
+    lines.append(f"- started {info.get('start', '?')}, ended {info.get('end', '?')}"
+                 + (f", {wall:.0f} s wall" if isinstance(wall, (int, float)) else "")
+                 + f", {info.get('jobs', '?')} jobs, runner {info.get('runner', '?')}"
+                 + (" (interrupted)" if info.get("interrupted") else ""))
+    lines.append(f"- machine: {machine.get('processor', '?')}, {machine.get('cpus', '?')} CPUs, "
+                 f"Python {machine.get('python', '?')}")
+    if walls:
+        lines.append(f"- session wall time: median {float(np.median(walls)):.1f} s, "
+                     f"max {max(walls):.1f} s")
+    if info.get("error"):
+        lines.append(f"- {info['error']}")
+    return lines + [""]
