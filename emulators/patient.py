@@ -185,6 +185,8 @@ class PatientModel:
         ad, bd = discretise(self.pk, ts_s)
         self._ad = tuple(tuple(float(v) for v in row) for row in ad)
         self._bd = tuple(float(v) for v in bd)
+        # the same 20 numbers flat: step() unpacks them at once (hil bench: cost per step)
+        self._ad_bd = tuple(v for row in self._ad for v in row) + self._bd
         self._inv_v1 = 1.0 / self.pk.v1_l
         self.ec50_ug_ml = patient.ec50_ug_ml
         self.x = [0.0, 0.0, 0.0, 0.0]
@@ -207,16 +209,18 @@ class PatientModel:
         if not (rate_mg_min >= 0.0 and math.isfinite(rate_mg_min)):
             raise ValueError(f"infusion rate must be a finite non-negative number, got {rate_mg_min!r}")
         x0, x1, x2, x3 = self.x
-        a, b = self._ad, self._bd
+        a00, a01, a02, a03, a10, a11, a12, a13, a20, a21, a22, a23, a30, a31, a32, a33, b0, b1, b2, b3 = \
+            self._ad_bd
+        ce = a30 * x0 + a31 * x1 + a32 * x2 + a33 * x3 + b3 * rate_mg_min
         self.x = [
-            a[0][0] * x0 + a[0][1] * x1 + a[0][2] * x2 + a[0][3] * x3 + b[0] * rate_mg_min,
-            a[1][0] * x0 + a[1][1] * x1 + a[1][2] * x2 + a[1][3] * x3 + b[1] * rate_mg_min,
-            a[2][0] * x0 + a[2][1] * x1 + a[2][2] * x2 + a[2][3] * x3 + b[2] * rate_mg_min,
-            a[3][0] * x0 + a[3][1] * x1 + a[3][2] * x2 + a[3][3] * x3 + b[3] * rate_mg_min,
+            a00 * x0 + a01 * x1 + a02 * x2 + a03 * x3 + b0 * rate_mg_min,
+            a10 * x0 + a11 * x1 + a12 * x2 + a13 * x3 + b1 * rate_mg_min,
+            a20 * x0 + a21 * x1 + a22 * x2 + a23 * x3 + b2 * rate_mg_min,
+            ce,
         ]
         self.t_s += self.ts_s
         self.given_mg += rate_mg_min * self.ts_s / 60.0
-        return self.bis
+        return hill_bis(ce, self.patient, self.ec50_ug_ml)
 
 
 class PopulationModel:

@@ -86,9 +86,14 @@ def remote_key(serial: str) -> str:
 
 
 # --- frames -------------------------------------------------------------------
+# printable ASCII; '!' starts a frame, '^' and '|' are separators (a regex: every frame
+# is checked, and a test of each character costs more than the rest of the encoding)
+_FIELD_TEXT = re.compile(r"[\x20\x22-\x5d\x5f-\x7b\x7d\x7e]*")
+_FRAME_TEXT = re.compile(rb"[\x20-\x7b\x7d\x7e]*")     # printable ASCII but '|'
+
+
 def _field_ok(text: str) -> bool:
-    # printable ASCII; '!' starts a frame, '^' and '|' are separators
-    return all(" " <= ch <= "~" and ch not in "!^|" for ch in text)
+    return _FIELD_TEXT.fullmatch(text) is not None
 
 
 @dataclass(frozen=True)
@@ -235,7 +240,7 @@ class AsenaDecoder:
             return self._refuse(out, FrameFault.MALFORMED, raw)
         if crc16(text) != int(crc, 16):
             return self._refuse(out, FrameFault.BAD_CRC, raw)
-        if not all(0x20 <= b <= 0x7E and b != 0x7C for b in text):
+        if _FRAME_TEXT.fullmatch(text) is None:
             return self._refuse(out, FrameFault.MALFORMED, raw)
         fields = tuple(text.decode("ascii").split(FIELD_SEP))
         if not fields[0]:
