@@ -44,7 +44,7 @@ from emulators.faults import FaultTimeline, validate_schedule
 from emulators.patient import Patient
 from emulators.pump_model import Alarm, PumpConfig, SyringePump
 from emulators.record import EventLog, TrendWriter
-from emulators.simulated_patient import SimulatedPatient
+from emulators.simulated_patient import SimulatedPatient, rate_at
 from protocol import pump_profile
 from protocol.links import open_can
 
@@ -158,16 +158,6 @@ class TickBatch:
 
     def __exit__(self, *exc) -> None:
         self._cork(0)
-
-
-def rate_at(profile, t_s: float) -> float:
-    """Piecewise-constant (t_s, rate) breakpoints; 0 before the first one."""
-    rate = 0.0
-    for start_s, value in profile:
-        if start_s > t_s:
-            break
-        rate = value
-    return rate
 
 
 def simulated_patient(config: RigConfig) -> SimulatedPatient:

@@ -65,3 +65,14 @@ class SimulatedPatient:
             bis_measured = min(100.0, max(0.0, bis_true + self.noise.sample()))
         return PatientSample(t, model.cp_ug_ml, model.ce_ug_ml, bis_true, bis_measured, delta,
                              model.ec50_ug_ml)
+
+
+def rate_at(profile, t_s: float) -> float:
+    """A piecewise-constant rate profile, (t_s, rate_mg_min) breakpoints in time
+    order: the rate of the last breakpoint at or before t_s, 0 before the first."""
+    rate = 0.0
+    for start_s, value in profile:
+        if start_s > t_s:
+            break
+        rate = value
+    return rate

@@ -13,6 +13,7 @@ from emulators.patient import NOMINAL_PATIENT, table_patient
 from emulators.pump_model import PumpConfig
 from emulators.rig import CLOCKS, Rig, RigConfig
 from tools.cmd_patient import read_rates
+from tools.cmd_rig import can_option
 from tools.records import read_trend
 from tools.usage import UsageError
 
@@ -76,12 +77,7 @@ def _paths(args) -> dict:
 
 
 def run_pump(args) -> int:
-    can = None
-    if args.can:
-        try:
-            can = json.loads(args.can)
-        except json.JSONDecodeError as error:
-            raise UsageError(f"--can is not valid JSON: {error}") from None
+    can = can_option(args.can)
     try:
         pump = PumpConfig(concentration_mg_ml=args.concentration, syringe_ml=args.syringe,
                           on_host_loss=args.on_host_loss)

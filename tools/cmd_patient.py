@@ -7,7 +7,7 @@ import sys
 
 from emulators.disturbance import PROFILES, disturbance
 from emulators.patient import NOMINAL_PATIENT, PATIENTS, table_patient
-from emulators.simulated_patient import SimulatedPatient
+from emulators.simulated_patient import SimulatedPatient, rate_at
 from tools.cli import UsageError
 
 
@@ -70,15 +70,6 @@ def read_rates(path: str) -> list[tuple[float, float]]:
     if not points:
         raise UsageError(f"{path}: no rates after the header")
     return points
-
-
-def rate_at(points: list[tuple[float, float]], t_s: float) -> float:
-    rate = 0.0  # before the first breakpoint nothing is infused
-    for start, value in points:
-        if start > t_s:
-            break
-        rate = value
-    return rate
 
 
 def run_simulate(args) -> int:

@@ -42,6 +42,16 @@ def register(subparsers) -> None:
     p.set_defaults(func=run)
 
 
+def can_option(text: str | None) -> dict | None:
+    """--can JSON: a python-can configuration (protocol.links.open_can checks its contents)."""
+    if not text:
+        return None
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as error:
+        raise UsageError(f"--can is not valid JSON: {error}") from None
+
+
 def run(args) -> int:
     try:
         scenario = load_scenario(args.scenario)
@@ -67,12 +77,7 @@ def run(args) -> int:
         if not args.record:
             raise UsageError("--tick-log needs --record DIR (ticks.csv goes into the record folder)")
         overrides["tick_log"] = True
-    can = None
-    if args.can:
-        try:
-            can = json.loads(args.can)
-        except json.JSONDecodeError as error:
-            raise UsageError(f"--can is not valid JSON: {error}") from None
+    can = can_option(args.can)
     try:
         config = rig_config(scenario, record_dir=Path(args.record) if args.record else None,
                             endpoints_path=Path(args.endpoints) if args.endpoints else None,
