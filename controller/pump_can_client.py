@@ -48,6 +48,7 @@ import can
 import canopen
 from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
+from controller.pump_units import PumpRateUnits
 from protocol import pump_profile as pp
 from protocol.links import open_can
 
@@ -65,7 +66,7 @@ class PumpNotResponding(RuntimeError):
 
 
 @dataclass(frozen=True)
-class PumpInfo:
+class PumpInfo(PumpRateUnits):
     """What connect() read from the pump over SDO."""
 
     vendor_id: int
@@ -79,20 +80,6 @@ class PumpInfo:
     rate_max_ml_h: float
     producer_heartbeat_ms: int
     alarm_flags: int
-
-    def mg_min_to_ml_h(self, rate_mg_min: float) -> float:
-        return rate_mg_min * 60.0 / self.concentration_mg_ml
-
-    def ml_h_to_mg_min(self, rate_ml_h: float) -> float:
-        return rate_ml_h * self.concentration_mg_ml / 60.0
-
-    @property
-    def rate_min_mg_min(self) -> float:
-        return self.ml_h_to_mg_min(self.rate_min_ml_h)
-
-    @property
-    def rate_max_mg_min(self) -> float:
-        return self.ml_h_to_mg_min(self.rate_max_ml_h)
 
 
 @dataclass(frozen=True)

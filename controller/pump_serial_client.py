@@ -44,6 +44,7 @@ from dataclasses import dataclass
 
 import serial
 
+from controller.pump_units import PumpRateUnits
 from protocol import asena as a
 from protocol.asena import ErrorCode
 from protocol.links import ASENA_BAUD, LinkError, open_serial
@@ -79,7 +80,7 @@ class PumpProtocolError(PumpCommError):
 
 
 @dataclass(frozen=True)
-class PumpInfo:
+class PumpInfo(PumpRateUnits):
     """What connect() learned."""
 
     serial: str
@@ -91,20 +92,6 @@ class PumpInfo:
     concentration_mg_ml: float
     concentration_source: str       # "pump" (INF_CONC) or "configured"
     rate_min_ml_h: float = a.RATE_MIN_ML_H
-
-    def mg_min_to_ml_h(self, rate_mg_min: float) -> float:
-        return rate_mg_min * 60.0 / self.concentration_mg_ml
-
-    def ml_h_to_mg_min(self, rate_ml_h: float) -> float:
-        return rate_ml_h * self.concentration_mg_ml / 60.0
-
-    @property
-    def rate_min_mg_min(self) -> float:
-        return self.ml_h_to_mg_min(self.rate_min_ml_h)
-
-    @property
-    def rate_max_mg_min(self) -> float:
-        return self.ml_h_to_mg_min(self.rate_max_ml_h)
 
 
 @dataclass(frozen=True)
