@@ -724,9 +724,12 @@ def a_answers(ctx: AsciiTester):
     c = Checks()
     i = ctx.mark()
     t0 = ctx.send(b"V")
-    r = ctx.wait_for(lambda r: True, ctx.reply_timeout_s, i)
-    need(r, f"V -> nothing within {ctx.reply_timeout_s:.2f} s" + ctx.evidence_tail(i))
-    c.expect(r.kind == "VERSION", f"V -> {r}", "a VERSION record")
+    # Data lines already on their way (output left on) may come first: the answer is the VERSION
+    # record among them; BIS-1.2 is the clause that wants nothing else.
+    r = ctx.wait_record("VERSION", i)
+    what = "no VERSION record" if ctx.since(i) else "nothing"
+    need(r, f"V -> {what} within {ctx.reply_timeout_s:.2f} s" + ctx.evidence_tail(i))
+    c.expect(True, f"V -> {r}")
     c.note(f"in {(r.t - t0) * 1000:.0f} ms on {ctx.path} opened {BIS_ASCII_BAUD} 8N1, no flow control")
     return c.verdict()
 
