@@ -185,42 +185,67 @@ class PatientModel:
         ad, bd = discretise(self.pk, ts_s)
         self._ad = tuple(tuple(float(v) for v in row) for row in ad)
         self._bd = tuple(float(v) for v in bd)
-        # the same 20 numbers flat: step() unpacks them at once (hil bench: cost per step)
-        self._ad_bd = tuple(v for row in self._ad for v in row) + self._bd
+        # Ce does not act on the compartments, so column 3 of Ad is (0, 0, 0, a33): step()
+        # leaves those zeros out and unpacks the 17 other numbers at once (hil bench: cost a step).
+        (a00, a01, a02, _), (a10, a11, a12, _), (a20, a21, a22, _), (a30, a31, a32, a33) = self._ad
+        self._coefficients = (a00, a01, a02, a10, a11, a12, a20, a21, a22, a30, a31, a32, a33) + self._bd
         self._inv_v1 = 1.0 / self.pk.v1_l
+        self._e0, self._emax, self._gamma = patient.e0, patient.emax, patient.gamma
         self.ec50_ug_ml = patient.ec50_ug_ml
-        self.x = [0.0, 0.0, 0.0, 0.0]
-        self.t_s = 0.0
-        self.given_mg = 0.0
+        # the state in plain attributes (cheaper than a list in step()): A1, A2, A3 mg, Ce ug/ml
+        self._a1_mg = self._a2_mg = self._a3_mg = self._ce_ug_ml = 0.0
+        self._steps = 0
+        self._rate_sum_mg_min = 0.0
+
+    @property
+    def x(self) -> list[float]:
+        """The state [A1 mg, A2 mg, A3 mg, Ce ug/ml]."""
+        return [self._a1_mg, self._a2_mg, self._a3_mg, self._ce_ug_ml]
+
+    @x.setter
+    def x(self, state) -> None:
+        self._a1_mg, self._a2_mg, self._a3_mg, self._ce_ug_ml = (float(v) for v in state)
+
+    @property
+    def t_s(self) -> float:
+        return self._steps * self.ts_s
+
+    @property
+    def given_mg(self) -> float:
+        return self._rate_sum_mg_min * self.ts_s / 60.0
 
     @property
     def cp_ug_ml(self) -> float:
-        return self.x[0] * self._inv_v1
+        return self._a1_mg * self._inv_v1
 
     @property
     def ce_ug_ml(self) -> float:
-        return self.x[3]
+        return self._ce_ug_ml
 
     @property
     def bis(self) -> float:
-        return hill_bis(self.x[3], self.patient, self.ec50_ug_ml)
+        return hill_bis(self._ce_ug_ml, self.patient, self.ec50_ug_ml)
 
     def step(self, rate_mg_min: float) -> float:
-        if not (rate_mg_min >= 0.0 and math.isfinite(rate_mg_min)):
+        # one chained comparison: NaN, infinities and negatives all fail it
+        if not 0.0 <= rate_mg_min < math.inf:
             raise ValueError(f"infusion rate must be a finite non-negative number, got {rate_mg_min!r}")
-        x0, x1, x2, x3 = self.x
-        a00, a01, a02, a03, a10, a11, a12, a13, a20, a21, a22, a23, a30, a31, a32, a33, b0, b1, b2, b3 = \
-            self._ad_bd
-        ce = a30 * x0 + a31 * x1 + a32 * x2 + a33 * x3 + b3 * rate_mg_min
-        self.x = [
-            a00 * x0 + a01 * x1 + a02 * x2 + a03 * x3 + b0 * rate_mg_min,
-            a10 * x0 + a11 * x1 + a12 * x2 + a13 * x3 + b1 * rate_mg_min,
-            a20 * x0 + a21 * x1 + a22 * x2 + a23 * x3 + b2 * rate_mg_min,
-            ce,
-        ]
-        self.t_s += self.ts_s
-        self.given_mg += rate_mg_min * self.ts_s / 60.0
-        return hill_bis(ce, self.patient, self.ec50_ug_ml)
+        u = rate_mg_min
+        x0, x1, x2 = self._a1_mg, self._a2_mg, self._a3_mg
+        a00, a01, a02, a10, a11, a12, a20, a21, a22, a30, a31, a32, a33, b0, b1, b2, b3 = self._coefficients
+        ce = self._ce_ug_ml = a30 * x0 + a31 * x1 + a32 * x2 + a33 * self._ce_ug_ml + b3 * u
+        self._a1_mg = a00 * x0 + a01 * x1 + a02 * x2 + b0 * u
+        self._a2_mg = a10 * x0 + a11 * x1 + a12 * x2 + b1 * u
+        self._a3_mg = a20 * x0 + a21 * x1 + a22 * x2 + b2 * u
+        self._steps += 1
+        self._rate_sum_mg_min += u
+        # hill_bis inlined (this is the hot path of every study)
+        if ce <= 0.0:
+            bis = self._e0
+        else:
+            ratio = (ce / self.ec50_ug_ml) ** self._gamma
+            bis = self._e0 - self._emax * ratio / (1.0 + ratio)
+        return 100.0 if bis > 100.0 else 0.0 if bis < 0.0 else bis
 
 
 class PopulationModel:

@@ -108,6 +108,30 @@ def test_hill_curve():
     assert hill_bis(1e6, PATIENTS[6]) == 0.0  # Emax > E0: clipped at 0
 
 
+def test_step_returns_the_hill_curve_of_its_own_ce():
+    """step() inlines the Hill equation: it must agree with hill_bis, clipping included
+    (Emax > E0 for both patients: a deep Ce gives below 0 unclipped), and follow a changed EC50."""
+    for number in (6, 13):
+        model = PatientModel(PATIENTS[number])
+        seen = set()
+        for k in range(1200):
+            if k == 600:
+                model.ec50_ug_ml *= 0.5        # drift: the returned BIS follows at once
+            bis = model.step(400.0 if k < 900 else 0.0)
+            assert bis == hill_bis(model.ce_ug_ml, model.patient, model.ec50_ug_ml)
+            assert model.bis == bis
+            seen.add(bis)
+        assert min(seen) == 0.0 and max(seen) > 50.0    # clipped at depth, and came back up
+
+
+def test_step_refuses_a_bad_rate():
+    model = PatientModel(PATIENTS[13])
+    for bad in (-1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="finite non-negative"):
+            model.step(bad)
+    assert model.t_s == 0.0 and model.x == [0.0, 0.0, 0.0, 0.0]
+
+
 def crossing_time_s(patient, rate=50.0, level=50.0):
     model = PatientModel(patient)
     previous = model.bis

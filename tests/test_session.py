@@ -100,8 +100,11 @@ mode = "realtime"
 speed = 20
 """)
     out = tmp_path / "session"
+    # SIGINT back to its default in the child: a test run started in the background (`make test &`)
+    # inherits it ignored, and Python then never turns it into KeyboardInterrupt.
     process = subprocess.Popen([sys.executable, "-m", "tools.cli", "session", str(path), "--out", str(out),
-                                "--no-plots"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+                                "--no-plots"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                               preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.monotonic() + 30
     while time.monotonic() < deadline:
         trend = out / "trend.csv"
