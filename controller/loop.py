@@ -35,7 +35,7 @@ One cycle (controller/README.md, "Loop"; ../notes on the rig's tick):
   remote control back; the infusion is not stopped by the controller: the
   pump's own host-loss setting decides, as at a bedside).
 
-The log (ControlLog): one JSON object per line, flushed per line, with
+The log (ControlLog): one JSON object per line, written after each cycle, with
 `kind`, bus time `t_s` (null where there is none) and `wall_s` (time.time(),
 for latency studies). Kinds: controller_start, bis_connected, pump_connected,
 sample, algorithm, decision, event (each change a decision reports),
@@ -202,7 +202,13 @@ _ENCODER = json.JSONEncoder(allow_nan=False, separators=(",", ":"))
 
 
 class ControlLog:
-    """JSON lines, one flushed line per record. `target`: a path, a text file, or None (stdout)."""
+    """JSON lines. `target`: a path, a text file, or None (stdout).
+
+    `write` stamps a record and keeps it; `flush` encodes and writes what was
+    kept. The loop flushes after every cycle, once the cycle's command is on
+    the wire, so encoding never delays a command (hil bench: it was a tenth
+    of a lockstep tick), and after start-up and at the end. A process killed
+    outright loses at most the records of the cycle it was in."""
 
     def __init__(self, target=None, wall_clock=time.time):
         self._wall = wall_clock
@@ -213,16 +219,26 @@ class ControlLog:
             self._file, self._own = target, False
         else:
             self._file, self._own = open(target, "a", encoding="utf-8"), True
+        self._pending: list[dict] = []
         self.records = 0
 
     def write(self, kind: str, t_s: float | None, **fields) -> None:
         record = {"kind": kind, "t_s": t_s, "wall_s": round(self._wall(), 6)}
         record.update(fields)
-        self._file.write(_ENCODER.encode(_jsonable(record)) + "\n")
-        self._file.flush()
+        self._pending.append(record)
         self.records += 1
 
+    def flush(self) -> None:
+        if not self._pending:
+            return
+        # encoded only now: what the loop logs is immutable or made fresh for the record
+        lines = [_ENCODER.encode(_jsonable(record)) + "\n" for record in self._pending]
+        self._pending.clear()
+        self._file.write("".join(lines))
+        self._file.flush()
+
     def close(self) -> None:
+        self.flush()
         if self._own and not self._file.closed:
             self._file.close()
 
@@ -498,6 +514,7 @@ class ControlLoop:
             self.log.write("bis_connected", None)
             info = self.pump.connect()
             self.log.write("pump_connected", None, info=info)
+            self.log.flush()                 # the session waits for pump_connected
             if self.pump_kind == "serial":
                 self.pump.last_heard_wall_s = self._mono()
             now = self._mono()
@@ -508,6 +525,7 @@ class ControlLoop:
                 else:
                     self._serial_cycle()
                 self._check_rig()
+                self.log.flush()             # the cycle's command is out: now the records
                 if self.max_cycles is not None and self.cycles >= self.max_cycles:
                     self.stop("max_cycles")
         except BaseException as error:
@@ -522,11 +540,13 @@ class ControlLoop:
         self.log.write("controller_end", self._current_t_s(), reason=self._stop_reason, cycles=self.cycles,
                        counters=self.counters, decisions=self.supervisor.counts,
                        samples_rejected=self.supervisor.rejected)
+        self.log.flush()
         for name, close in (("bis", self.bis.close), ("pump", self.pump.close)):
             try:
                 close()
             except Exception as error:   # closing goes on for the other device
                 self.log.write("error", None, device=name, error=f"closing: {error!r}")
+        self.log.flush()
 
     def _current_t_s(self) -> float | None:
         return self.t_s

@@ -56,9 +56,11 @@ SIM_EPOCH = datetime.datetime(2026, 1, 1, 8, 0, 0)
 
 TS_S = 1.0
 TIME_PERIOD_TICKS = 60
-# selectors round a wait's timeout up to whole milliseconds (epoll): a realtime window's
-# last part is slept precisely instead, or ticks would start up to 1 ms late.
-SELECT_RESOLUTION_S = 0.001
+# A realtime window's last part is polled, not slept: epoll rounds a timeout up to whole
+# milliseconds, and waking an idle (virtual) CPU costs about as much again, so a tick that
+# slept to its deadline started ~1 ms late (hil bench). 2 ms of polling a tick is 0.2 % of
+# a core at speed 1.
+REALTIME_POLL_S = 0.002
 CLOCKS = ("lockstep", "realtime")
 PUMP_FACES = ("can", "serial", "both", "none")
 BIS_MODES = ("binary", "ascii")
@@ -452,11 +454,7 @@ class Rig:
                 left = deadline - time.monotonic()
                 if left <= 0:
                     break
-                if left > SELECT_RESOLUTION_S:
-                    self._serve(left - SELECT_RESOLUTION_S)
-                else:           # then what came in meanwhile, still in this window
-                    time.sleep(left)
-                    self._serve(0)
+                self._serve(left - REALTIME_POLL_S if left > REALTIME_POLL_S else 0)
             return
         # The CAN host answers every SYNC; the Asena host answers every BIS sample.
         awaited = "pump-can" in self._controlled_by or (sample_sent and "pump-serial" in self._controlled_by)

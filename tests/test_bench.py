@@ -48,8 +48,13 @@ def test_realtime_figures_measure_from_the_ideal_tick_times_in_steady_state():
     figures = bench.realtime_figures(ticks, speed=2.0, controller=controller)
     assert figures["closed_loop_ticks"] == 2
     assert figures["first_cycle_latency_ms"] == pytest.approx(90.0, abs=1e-6)
+    # period jitter: tick 3 came 0.502 s after tick 2, tick 4 0.499 s after tick 3
     assert figures["jitter_ms"]["max"] == pytest.approx(2.0, abs=1e-6)
     assert figures["jitter_ms"]["p50"] == pytest.approx(1.0, abs=1e-6)
+    assert sorted(figures["values"]["jitter"]) == pytest.approx([0.001, 0.002], abs=1e-9)
+    # lateness: 2 ms and 1 ms behind tick 0 + k Ts / speed
+    assert figures["lateness_ms"]["max"] == pytest.approx(2.0, abs=1e-6)
+    assert figures["lateness_ms"]["p50"] == pytest.approx(1.0, abs=1e-6)
     assert figures["latency_ms"]["max"] == pytest.approx(6.0, abs=1e-6)
     assert figures["latency_ms"]["p50"] == pytest.approx(4.0, abs=1e-6)
     # the controller's records are matched to the tick by wall time
@@ -117,7 +122,8 @@ def test_the_tick_log_and_the_figures_agree(tiny_run):
     for row in closed[1:]:
         assert row["bis_wall_s"] <= row["command_wall_s"] < row["start_wall_s"] + 0.1
     run = figures["details"]["realtime"][0]
-    assert figures["realtime_latency_p99_ms"] == run["latency_p99_ms"]["median"] <= run["latency_max_ms"]["median"]
+    assert figures["realtime_latency_p99_ms"] == run["latency_pooled_ms"]["p99"] <= run["latency_pooled_ms"]["max"]
+    assert run["latency_pooled_ms"]["count"] == sum(r["latency_ms"]["count"] for r in run["runs"])
     # a lockstep session's loop is at least as fast as the whole session with its start-up
     lockstep = figures["details"]["lockstep"]["can"]
     assert figures["lockstep_can_sim_s_per_s"] > lockstep["session_sim_s_per_s"]["median"]
@@ -128,7 +134,7 @@ def test_bench_text_report_names_every_part(tiny_run):
     text = "\n".join(cmd_bench.report_lines(figures["details"]))
     for words in ("patient model, one patient", "peer: not available", "lockstep session, can pump",
                   "lockstep session, serial pump", "paper study", "in-process runner", "realtime, can pump, speed 10",
-                  "tick jitter", "control latency", "peak memory"):
+                  "tick period jitter", "tick lateness", "control latency", "peak memory"):
         assert words in text, words
 
 

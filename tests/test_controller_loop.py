@@ -630,11 +630,15 @@ def test_sample_clock_continues_after_a_restart():
     assert clock.map(float("nan")) == (17.0, False)
 
 
-def test_log_to_a_file_is_flushed_per_line(tmp_path):
+def test_log_to_a_file_is_written_at_each_flush(tmp_path):
     path = tmp_path / "log.jsonl"
     log = ControlLog(path)
     log.write("sample", 1.0, bis=float("nan"), reasons=("bis_invalid",), alarms=frozenset({"b", "a"}))
+    assert path.read_text() == ""                      # kept until the cycle's end
+    log.flush()
     line = path.read_text()                            # readable before close
     assert json.loads(line) == {"kind": "sample", "t_s": 1.0, "wall_s": json.loads(line)["wall_s"],
                                 "bis": "nan", "reasons": ["bis_invalid"], "alarms": ["a", "b"]}
-    log.close()
+    log.write("decision", 2.0)
+    log.close()                                        # close writes what is left
+    assert [json.loads(x)["kind"] for x in path.read_text().splitlines()] == ["sample", "decision"]

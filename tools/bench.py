@@ -404,13 +404,18 @@ def realtime_figures(ticks: list[dict], speed: float, controller: dict | None = 
     after the first one whose command reached the pump (before it the controller was
     still starting; its first cycle overlaps its own start-up and is reported apart).
 
-    jitter: each tick's start minus its ideal wall time (tick 0's start + k Ts / speed);
-    latency: the pump face receiving the tick's rate command minus the tick's BIS
-    frame written; the controller's part from its log: the BIS frame to the controller's
-    first sample record after it, and to its first decision after it (within the tick)."""
+    jitter (period jitter): how far each tick's period, from the previous tick's start
+    to its own, is from Ts / speed; lateness: each tick's start minus its ideal wall
+    time (tick 0's start + k Ts / speed), which also holds the rig's constant work
+    between a window's end and the next tick; latency: the pump face receiving the
+    tick's rate command minus the tick's BIS frame written; the controller's part from
+    its log: the BIS frame to the controller's first sample record after it, and to its
+    first decision after it (within the tick). `values` keeps the raw seconds, so that
+    runs can be pooled."""
     closed = [row for row in ticks if row["command_wall_s"] is not None]
-    figures = {"ticks": len(ticks), "closed_loop_ticks": 0, "jitter_ms": None, "latency_ms": None,
-               "bis_to_controller_sample_ms": None, "bis_to_decision_ms": None, "first_cycle_latency_ms": None}
+    figures = {"ticks": len(ticks), "closed_loop_ticks": 0, "jitter_ms": None, "lateness_ms": None,
+               "latency_ms": None, "bis_to_controller_sample_ms": None, "bis_to_decision_ms": None,
+               "first_cycle_latency_ms": None, "values": {"jitter": [], "latency": []}}
     if not ticks or not closed:
         return figures
     t0, period_s = ticks[0]["start_wall_s"], 1.0 / speed
@@ -418,10 +423,16 @@ def realtime_figures(ticks: list[dict], speed: float, controller: dict | None = 
     if first["bis_wall_s"] is not None:
         figures["first_cycle_latency_ms"] = (first["command_wall_s"] - first["bis_wall_s"]) * 1e3
     loop = [row for row in ticks if row["k"] > first["k"]]
+    by_k = {row["k"]: row for row in ticks}
     figures["closed_loop_ticks"] = len(loop)
-    figures["jitter_ms"] = percentiles_ms([row["start_wall_s"] - (t0 + row["k"] * period_s) for row in loop])
-    figures["latency_ms"] = percentiles_ms([row["command_wall_s"] - row["bis_wall_s"] for row in loop
-                                            if row["bis_wall_s"] is not None and row["command_wall_s"] is not None])
+    jitter = [abs(row["start_wall_s"] - by_k[row["k"] - 1]["start_wall_s"] - period_s)
+              for row in loop if row["k"] - 1 in by_k]
+    latency = [row["command_wall_s"] - row["bis_wall_s"] for row in loop
+               if row["bis_wall_s"] is not None and row["command_wall_s"] is not None]
+    figures["values"] = {"jitter": jitter, "latency": latency}
+    figures["jitter_ms"] = percentiles_ms(jitter)
+    figures["lateness_ms"] = percentiles_ms([row["start_wall_s"] - (t0 + row["k"] * period_s) for row in loop])
+    figures["latency_ms"] = percentiles_ms(latency)
     if controller:
         for name, kind in (("bis_to_controller_sample_ms", "sample"), ("bis_to_decision_ms", "decision")):
             parts = []
@@ -446,13 +457,17 @@ def realtime_session(face: str, speed: float, duration_s: float, out_dir: Path) 
 def bench_realtime(face: str, speed: float, duration_s: float, repeats: int, work_dir: Path) -> dict:
     runs = [realtime_session(face, speed, duration_s, Path(work_dir) / f"realtime-{face}-x{speed:g}-{i}")
             for i in range(repeats)]
-    out = {"face": face, "speed": speed, "sim_s": duration_s, "runs": runs}
-    for name in ("jitter_ms", "latency_ms", "bis_to_controller_sample_ms", "bis_to_decision_ms"):
+    out = {"face": face, "speed": speed, "sim_s": duration_s}
+    for name in ("jitter_ms", "lateness_ms", "latency_ms", "bis_to_controller_sample_ms", "bis_to_decision_ms"):
         for stat in ("p50", "p99", "max"):
             values = [r[name][stat] for r in runs if r[name]]
             out[f"{name[:-3]}_{stat}_ms"] = _spread(values) if values else None
+    # the ticks of all runs together: a p99 of a few hundred ticks rather than of each run's few dozen
+    for name in ("jitter", "latency"):
+        out[f"{name}_pooled_ms"] = percentiles_ms([v for r in runs for v in r["values"][name]])
     first = [r["first_cycle_latency_ms"] for r in runs if r["first_cycle_latency_ms"] is not None]
     out["first_cycle_latency_ms"] = _spread(first) if first else None
+    out["runs"] = [{k: v for k, v in r.items() if k != "values"} for r in runs]
     return out
 
 
@@ -503,7 +518,8 @@ class BenchPlan:
     lockstep_repeats: int = 3
     lockstep_s: float = 900.0
     inprocess_repeats: int = 5
-    realtime: tuple = (("can", 1.0, 30.0), ("can", 10.0, 120.0), ("serial", 1.0, 30.0), ("serial", 10.0, 120.0))
+    # (face, speed, simulated s): at speed 1, 2 x 60 ticks pooled for the p99s
+    realtime: tuple = (("can", 1.0, 60.0), ("can", 10.0, 300.0), ("serial", 1.0, 60.0), ("serial", 10.0, 300.0))
     realtime_repeats: int = 2
     memory_faces: tuple = ("can", "serial")
     memory_s: float = 3600.0
@@ -565,11 +581,11 @@ def headline(details: dict, realtime_speed: float = 1.0) -> dict:
     figures["study_wall_s"] = details["study"]["can"]["wall_s"]
     figures["inprocess_sim_s_per_s"] = details["inprocess"]["sim_s_per_s"]["median"]
     run = next(r for r in details["realtime"] if r["face"] == "can" and r["speed"] == realtime_speed)
-    for name, key in (("realtime_latency_p99_ms", "latency_p99_ms"), ("realtime_jitter_p99_ms", "jitter_p99_ms")):
+    for name, key in (("realtime_latency_p99_ms", "latency_pooled_ms"), ("realtime_jitter_p99_ms", "jitter_pooled_ms")):
         if not run[key]:
             raise RuntimeError(f"realtime at speed {realtime_speed:g}: no {key} (no command reached the pump "
                                f"after the first; see the records)")
-        figures[name] = run[key]["median"]
+        figures[name] = run[key]["p99"]
     memory = details["memory"]["can"]
     figures["rig_peak_rss_mb"] = memory["rig_peak_rss_mb"]
     figures["controller_peak_rss_mb"] = memory["controller_peak_rss_mb"]

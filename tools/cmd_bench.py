@@ -81,13 +81,18 @@ def report_lines(d: dict) -> list[str]:
     lines.append(f"in-process runner ({inproc['sim_s']:g} s): {_s(inproc['sim_s_per_s'], '.0f')} simulated s per wall s")
     lines.append("")
     for run in d["realtime"]:
+        runs = len(run["runs"])
         lines.append(f"realtime, {run['face']} pump, speed {run['speed']:g} ({run['sim_s']:g} s simulated, "
-                     f"{len(run['runs'])} run{'s' if len(run['runs']) != 1 else ''}; median over runs of p50 / p99 / max):")
-        for label, key in (("tick jitter", "jitter"), ("control latency, BIS frame -> pump", "latency"),
+                     f"{runs} run{'s' if runs != 1 else ''}; p50 / p99 / max):")
+        for label, key in (("tick period jitter", "jitter"), ("control latency, BIS frame -> pump", "latency")):
+            pooled = run.get(f"{key}_pooled_ms")
+            text = " / ".join(f"{pooled[stat]:.2f}" for stat in ("p50", "p99", "max")) if pooled else "-"
+            lines.append(f"  {label + ':':46s} {text} ms (the {pooled['count'] if pooled else 0} ticks of all runs)")
+        for label, key in (("tick lateness (start - ideal time)", "lateness"),
                            ("  of which BIS frame -> controller's decision", "bis_to_decision")):
             cells = [run.get(f"{key}_{stat}_ms") for stat in ("p50", "p99", "max")]
             text = " / ".join(f"{c['median']:.2f}" if c else "-" for c in cells)
-            lines.append(f"  {label + ':':46s} {text} ms")
+            lines.append(f"  {label + ':':46s} {text} ms (median over runs)")
         first = run.get("first_cycle_latency_ms")
         if first:
             lines.append(f"  (steady state: from the second closed-loop tick; the first cycle, during the "
