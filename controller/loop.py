@@ -131,9 +131,11 @@ class AsenaPumpClient(Protocol):
 
     def connect(self): ...
 
-    def cycle(self, rate_mg_min: float): ...  # CycleResult; PumpTimeout / PumpPortLost
+    def begin_cycle(self) -> bool: ...        # the cycle's INF goes out early (False: not sent)
 
-    def keep_alive(self): ...
+    def cycle(self, rate_mg_min: float, t_s: float | None = None): ...  # CycleResult; PumpTimeout / PumpPortLost
+
+    def keep_alive(self, t_s: float | None = None): ...   # REMOTE_CTRL when due by bus time t_s
 
     def alarm(self): ...                      # AlarmReply
 
@@ -382,7 +384,9 @@ class _AsenaPump:
         return result, {"ok": True}
 
     def cycle(self, t_s: float, rate_mg_min: float, wall_s: float) -> dict:
-        result, record = self._exchange(t_s, lambda: self.client.cycle(rate_mg_min), wall_s)
+        # the bus time: the driver sends REMOTE_CTRL only when due by the pump's watchdog
+        # (protocol/spec/asena.md, "Keep-alive rule")
+        result, record = self._exchange(t_s, lambda: self.client.cycle(rate_mg_min, t_s=t_s), wall_s)
         if result is None:
             return record
         record.update(result=result, ok=result.ok)
@@ -412,7 +416,7 @@ class _AsenaPump:
         return asena_alarm_name(reply.code) or "unknown_alarm"
 
     def keep_alive(self, t_s: float, wall_s: float) -> dict:
-        reply, record = self._exchange(t_s, self.client.keep_alive, wall_s)
+        reply, record = self._exchange(t_s, lambda: self.client.keep_alive(t_s=t_s), wall_s)
         if reply is not None:
             record["reply"] = reply
             if getattr(reply, "code", None) in (ErrorCode.NOT_REMOTE, ErrorCode.BAD_KEY):
@@ -421,6 +425,12 @@ class _AsenaPump:
 
     def needs_reinitialise(self) -> bool:
         return self.port_lost or self.needs_reconnect
+
+    def begin_cycle(self) -> None:
+        """The cycle's status query goes out now: the pump answers it while the
+        supervisor decides; cycle() reads the reply."""
+        if not self.needs_reinitialise():
+            self.client.begin_cycle()
 
     def reinitialise(self):
         if self.port_lost:
@@ -588,6 +598,7 @@ class ControlLoop:
         now = self._mono()
         if samples:
             self._last_sample_s = now
+            self.pump.begin_cycle()          # INF answered while the supervisor decides
             proposed, t_s = self._feed(samples, None)
             self._bus_anchor = (t_s, now)
             decision = self.supervisor.decide(t_s, proposed, self.pump.observation(t_s)[0])

@@ -8,14 +8,25 @@ one command at a time, each waiting for its reply.
     pump.cycle(0.0)                    # INF_STOP (the wire refuses 0 ml/h)
     pump.close()
 
-One control cycle (`cycle(rate_mg_min)`) is: the keep-alive
-`REMOTE_CTRL^ENABLED^<key>`, the status `INF`, `INF_START` if the rate is > 0
-and the pump is not infusing, and last the terminal command `INF_RATE^x.xx^ml/h`
-(rate > 0) or `INF_STOP` (rate == 0). The terminal command is always the last
-frame of the cycle: the rig closes its lockstep window on it. A cycle must come
-at least once per `info.response_max_ms` (the pump's watchdog, which it reports
-in COMMS_RESPONSE_MAX), or the pump raises AL_COMTO and stops; `keep_alive()`
-alone is enough between cycles.
+One control cycle (`cycle(rate_mg_min, t_s)`) is: the status `INF`, the
+keep-alive `REMOTE_CTRL^ENABLED^<key>` when it is due, `INF_START` if the rate
+is > 0 and the pump is not infusing, and last the terminal command
+`INF_RATE^x.xx^ml/h` (rate > 0) or `INF_STOP` (rate == 0). The terminal command
+is always the last frame of the cycle: the rig closes its lockstep window on it.
+`begin_cycle()` sends the INF ahead, as soon as the caller knows a cycle is
+coming (a BIS sample arrived), and returns at once: the pump answers while the
+caller works out the rate, and `cycle()` reads that reply. One command is on
+the wire at a time all the same; any other command in between makes cycle()
+ask again.
+
+The keep-alive is due (protocol/spec/asena.md, "Keep-alive rule") when no
+REMOTE_CTRL^ENABLED has been answered for a quarter of the pump's watchdog
+(`keepalive_period_s` = COMMS_RESPONSE_MAX / 4, read at connect: 1 s on a real
+GH's 4000 ms, as infupy sends it; 2.5 s on the rig's 10000 ms), counted in the
+bus time `t_s` the caller gives (the cycle's BIS sample time), so a lockstep
+run sends the same frames every time. Without `t_s` (or after connect(), or
+when bus time went back) it is sent. The caller must still come at least once
+per watchdog: `keep_alive(t_s)` alone is enough between cycles.
 
 Units: mg/min in, ml/h on the wire, converted with the concentration read from
 the pump (`INF_CONC`, a project extension; a pump that does not know it, such
@@ -39,6 +50,8 @@ Never imports emulators/.
 """
 from __future__ import annotations
 
+import os
+import select
 import time
 from dataclasses import dataclass
 
@@ -50,6 +63,8 @@ from protocol.asena import ErrorCode
 from protocol.links import ASENA_BAUD, LinkError, open_serial
 
 READ_SLICE_S = 0.02     # granularity of the reply wait (a read returns as soon as bytes arrive)
+KEEPALIVE_FRACTION = 0.25   # keep-alive at least every quarter of the pump's watchdog (bus time)
+_READ_BYTES = 4096
 
 
 class PumpCommError(Exception):
@@ -105,6 +120,7 @@ class CycleResult:
     started: bool                   # INF_START was sent (and accepted) in this cycle
     status: a.StatusReply | None    # INF before the terminal command (None if unreadable)
     errors: tuple = ()              # every ErrorReply / UnparsedReply of the cycle, in order
+    kept_alive: bool = True         # REMOTE_CTRL^ENABLED was sent in this cycle (it was due)
 
     @property
     def ok(self) -> bool:
@@ -137,7 +153,10 @@ class AsenaPumpClient:
         self.last_status: a.StatusReply | None = None
         self.stale_replies = 0          # replies that came too late or unasked, discarded
         self.timeouts = 0
+        self.keepalive_t_s: float | None = None   # bus time of the last keep-alive answered
         self._ser = None
+        self._port = None               # _FdPort or _PyserialPort over self._ser
+        self._status_due: float | None = None   # begin_cycle() sent INF: its reply is due by then
         self._decoder = a.AsenaDecoder()
 
     # -- port ---------------------------------------------------------------------------------
@@ -151,6 +170,7 @@ class AsenaPumpClient:
                 self._ser = open_serial(self.port, self.baudrate, timeout_s=READ_SLICE_S)
             except LinkError as error:
                 raise PumpPortLost(self.port, str(error)) from error
+            self._port = _FdPort(self._ser) if _FdPort.fits(self._ser) else _PyserialPort(self._ser)
             self._decoder = a.AsenaDecoder()
 
     def _drop_port(self) -> None:
@@ -159,7 +179,8 @@ class AsenaPumpClient:
                 self._ser.close()
             except (serial.SerialException, OSError):
                 pass
-            self._ser = None
+            self._ser = self._port = None
+        self._status_due = None
 
     def close(self, release: bool = True) -> None:
         """Hand remote control back (REMOTE_CTRL^DISABLED, best effort), close the port."""
@@ -212,6 +233,7 @@ class AsenaPumpClient:
         self.info = PumpInfo(serial_no, key, version, response_max, rate_max, syringe,
                              concentration, source)
         self.last_status = None
+        self.keepalive_t_s = None       # the bus time of this REMOTE_CTRL is unknown: due next cycle
         return self.info
 
     # -- conversions ------------------------------------------------------------------------------
@@ -226,22 +248,55 @@ class AsenaPumpClient:
         return self._info().ml_h_to_mg_min(rate_ml_h)
 
     # -- the control cycle --------------------------------------------------------------------------
-    def cycle(self, rate_mg_min: float) -> CycleResult:
-        """Keep-alive, status, INF_START if needed, then INF_RATE or INF_STOP (last)."""
+    @property
+    def keepalive_period_s(self) -> float:
+        """Longest bus time between keep-alives: a quarter of the pump's watchdog."""
+        return self._info().response_max_ms / 1000.0 * KEEPALIVE_FRACTION
+
+    def keep_alive_due(self, t_s: float | None) -> bool:
+        """Is a REMOTE_CTRL^ENABLED due at bus time t_s (None: unknown, so yes)?"""
+        last = self.keepalive_t_s
+        if t_s is None or last is None or t_s < last:    # bus time went back: a device restarted
+            return True
+        return t_s - last >= self.keepalive_period_s
+
+    def begin_cycle(self) -> bool:
+        """Send the next cycle's status query (INF) now, without waiting: the pump
+        answers while the caller works out the rate, and cycle() reads the reply.
+        Still one command at a time on the wire. False if nothing was sent (not
+        connected, already sent, or the port failed: cycle() then meets the failure)."""
+        if self._port is None or self.info is None or self._status_due is not None:
+            return False
+        deadline = time.monotonic() + self.reply_timeout_s
+        try:
+            self._discard_stale()
+            if not self._port.write(a.encode_command(a.StatusQuery()), deadline):
+                return False
+        except (serial.SerialException, OSError):
+            return False
+        self._status_due = deadline
+        return True
+
+    def cycle(self, rate_mg_min: float, t_s: float | None = None) -> CycleResult:
+        """Status (INF, unless begin_cycle() sent it), keep-alive if due at bus
+        time t_s, INF_START if needed, then INF_RATE or INF_STOP (last)."""
         if not (isinstance(rate_mg_min, (int, float)) and rate_mg_min >= 0
                 and rate_mg_min < float("inf")):
             raise ValueError(f"rate_mg_min must be a finite number >= 0, got {rate_mg_min!r}")
-        info = self._info()
+        self._info()                        # connect() first
         errors = []
-        keep = self._transact(a.RemoteCtrl(True, info.key))
-        if not isinstance(keep, a.RemoteCtrlReply):
-            errors.append(keep)
-        status = self._transact(a.StatusQuery())
+        early, self._status_due = self._status_due, None
+        status = self._transact(a.StatusQuery(), sent_deadline=early)
         if isinstance(status, a.StatusReply):
             self.last_status = status
         else:
             errors.append(status)
             status = None
+        kept_alive = self.keep_alive_due(t_s)
+        if kept_alive:
+            keep = self.keep_alive(t_s)
+            if not isinstance(keep, a.RemoteCtrlReply):
+                errors.append(keep)
         rate_ml_h = self.mg_min_to_ml_h(rate_mg_min)
         # What the wire would carry (2 dp, half-up); below the minimum it is a stop.
         wire_ml_h = a.parse_decimal(a.format_decimal(rate_ml_h, a.RATE_DECIMALS), a.RATE_DECIMALS)
@@ -261,13 +316,18 @@ class AsenaPumpClient:
             taken = 0.0 if isinstance(reply, a.InfStopReply) else None
         if taken is None:
             errors.append(reply)
+        if any(getattr(e, "code", None) == ErrorCode.NOT_REMOTE for e in errors):
+            self.keepalive_t_s = None       # remote control was lost: take it again next cycle
         return CycleResult(rate_mg_min, command, taken,
                            None if taken is None else self.ml_h_to_mg_min(taken),
-                           started, status, tuple(errors))
+                           started, status, tuple(errors), kept_alive)
 
-    def keep_alive(self):
-        """REMOTE_CTRL^ENABLED^key alone: RemoteCtrlReply, or the ErrorReply."""
-        return self._transact(a.RemoteCtrl(True, self._info().key))
+    def keep_alive(self, t_s: float | None = None):
+        """REMOTE_CTRL^ENABLED^key alone (at bus time t_s, if known): RemoteCtrlReply,
+        or the ErrorReply (then the next cycle sends it again)."""
+        reply = self._transact(a.RemoteCtrl(True, self._info().key))
+        self.keepalive_t_s = t_s if isinstance(reply, a.RemoteCtrlReply) else None
+        return reply
 
     # -- queries and single operations ---------------------------------------------------------------
     def status(self) -> a.StatusReply:
@@ -311,23 +371,40 @@ class AsenaPumpClient:
         """Send one command, return its reply (typed, ErrorReply or UnparsedReply)."""
         return self._transact(command)
 
-    def _transact(self, command):
-        if self._ser is None:
+    def _transact(self, command, sent_deadline: float | None = None):
+        """sent_deadline: the first attempt went out already (begin_cycle), its reply
+        is due by then."""
+        if self._port is None:
             raise PumpPortLost(self.port, "not open (connect() or reopen())")
+        if sent_deadline is None:
+            self._status_due = None         # another command first: an early INF's reply is stale
         frame = a.encode_command(command)
-        for _attempt in range(self.retries + 1):
-            self._discard_stale()
-            self._write(frame)
-            reply = self._await_reply(command.NAME, time.monotonic() + self.reply_timeout_s)
+        for attempt in range(self.retries + 1):
+            try:
+                if attempt == 0 and sent_deadline is not None:
+                    deadline, sent = sent_deadline, True
+                else:
+                    deadline = time.monotonic() + self.reply_timeout_s
+                    self._discard_stale()
+                    sent = self._port.write(frame, deadline)
+                reply = self._await_reply(command.NAME, deadline) if sent else None
+            except (serial.SerialException, OSError) as error:
+                self._lost(error)
             if reply is not None:
                 return reply
         self.timeouts += 1
         raise PumpTimeout(command.NAME, self.reply_timeout_s, self.retries + 1)
 
+    def _discard_stale(self) -> None:
+        # what came before our command is late or unasked: never its reply
+        waiting = self._port.read(None)
+        if waiting:
+            self.stale_replies += len(self._decoder.feed(waiting))
+
     def _await_reply(self, name: str, deadline: float):
         while True:
             found = None
-            for frame in self._decoder.feed(self._read()):
+            for frame in self._decoder.feed(self._port.read(deadline)):
                 reply = a.parse_reply(frame)
                 if found is None and _answers(reply, frame, name):
                     found = reply
@@ -338,29 +415,71 @@ class AsenaPumpClient:
             if time.monotonic() >= deadline:
                 return None
 
-    def _discard_stale(self) -> None:
-        try:
-            waiting = self._ser.in_waiting
-        except (serial.SerialException, OSError) as error:
-            self._lost(error)
-        if waiting:
-            self.stale_replies += len(self._decoder.feed(self._read()))
-
-    def _read(self) -> bytes:
-        try:
-            return self._ser.read(self._ser.in_waiting or 1)
-        except (serial.SerialException, OSError) as error:
-            self._lost(error)
-
-    def _write(self, data: bytes) -> None:
-        try:
-            self._ser.write(data)
-        except (serial.SerialException, OSError) as error:
-            self._lost(error)
-
     def _lost(self, error) -> None:
         self._drop_port()
         raise PumpPortLost(self.port, f"{error} (device restarted? use reopen())") from error
+
+
+class _FdPort:
+    """A serial device (a tty: a pty, a USB adapter) read and written through its
+    file descriptor: one poll, one read and one write per exchange (pyserial's
+    wrappers add a select and an ioctl to each). Raises OSError / SerialException
+    when the device has gone."""
+
+    @staticmethod
+    def fits(ser) -> bool:
+        # pyserial's posix Serial itself (its fd non-blocking); not URL ports (loop://, socket://,
+        # which have none) nor subclasses such as spy://, which must see every byte
+        return type(ser) is serial.Serial and isinstance(getattr(ser, "fd", None), int)
+
+    def __init__(self, ser):
+        self.fd = ser.fd
+        self._poll = select.poll()
+        self._poll.register(self.fd, select.POLLIN)
+
+    def read(self, deadline: float | None) -> bytes:
+        """What has arrived, waiting until `deadline` (monotonic) for the first byte;
+        None: do not wait."""
+        timeout_ms = 0 if deadline is None else max(0, int((deadline - time.monotonic()) * 1000) + 1)
+        if not self._poll.poll(timeout_ms):
+            return b""
+        try:
+            data = os.read(self.fd, _READ_BYTES)
+        except BlockingIOError:
+            return b""
+        if not data:    # readable but nothing: the other end closed (as pyserial reports it)
+            raise serial.SerialException("device reports readiness to read but returned no data "
+                                         "(device disconnected?)")
+        return data
+
+    def write(self, data: bytes, deadline: float) -> bool:
+        """All of `data`, or False if the device would not take it before `deadline`."""
+        view = memoryview(data)
+        while view:
+            try:
+                view = view[os.write(self.fd, view):]
+            except BlockingIOError:
+                left_ms = int((deadline - time.monotonic()) * 1000)
+                if left_ms <= 0 or not select.select([], [self.fd], [], left_ms / 1000)[1]:
+                    return False
+        return True
+
+
+class _PyserialPort:
+    """Any other pyserial port (a URL such as socket:// or loop://), through its API."""
+
+    def __init__(self, ser):
+        self.ser = ser
+
+    def read(self, deadline: float | None) -> bytes:
+        waiting = self.ser.in_waiting
+        if waiting or deadline is None:
+            return self.ser.read(waiting) if waiting else b""
+        return self.ser.read(1) + self.ser.read(self.ser.in_waiting)
+
+    def write(self, data: bytes, _deadline: float) -> bool:
+        self.ser.write(data)
+        return True
 
 
 def _answers(reply, frame: a.AsenaFrame, name: str) -> bool:

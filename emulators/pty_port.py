@@ -110,6 +110,8 @@ class PtyPort:
         self._tx_capture = self._rx_capture = None
         master, slave = os.openpty()
         self._master = master
+        self._poller = select.poll()      # one for the port's life: a HUP check at every call
+        self._poller.register(master, select.POLLIN)
         self._hold: int | None = slave   # our own slave fd while nobody is attached
         try:
             self.slave_path = os.ttyname(slave)
@@ -160,9 +162,7 @@ class PtyPort:
         return self._hold is None and not self._closed
 
     def _master_hup(self) -> bool:
-        poller = select.poll()
-        poller.register(self._master, select.POLLIN)
-        return any(ev & select.POLLHUP for _, ev in poller.poll(0))
+        return any(ev & select.POLLHUP for _, ev in self._poller.poll(0))
 
     def _open_hold(self) -> bool:
         try:
@@ -216,8 +216,14 @@ class PtyPort:
         data = bytes(data)
         if not data:
             return 0
-        if self._tx_capture is not None:
-            self._tx_capture.write(data)
+        try:
+            return self._write(data)
+        finally:
+            # after the bytes are on their way: the host is not kept waiting for the file
+            if self._tx_capture is not None:
+                self._tx_capture.write(data)
+
+    def _write(self, data: bytes) -> int:
         self.service()
         if self._hold is not None:
             self.stats.dropped_no_reader_bytes += len(data)
@@ -273,8 +279,9 @@ class PtyPort:
         total = 0
         hung_up = False
         while total < max_bytes:
+            want = min(_READ_CHUNK, max_bytes - total)
             try:
-                chunk = os.read(self._master, min(_READ_CHUNK, max_bytes - total))
+                chunk = os.read(self._master, want)
             except BlockingIOError:
                 break
             except OSError as e:
@@ -286,6 +293,8 @@ class PtyPort:
                 break
             chunks.append(chunk)
             total += len(chunk)
+            if len(chunk) < want:
+                break    # a short read took all there was (a hang-up is seen at the next call)
         if hung_up and self._hold is None:
             self._detach()
         data = b"".join(chunks)

@@ -14,6 +14,7 @@ are specified in protocol/spec/asena.md.
 """
 from __future__ import annotations
 
+import binascii
 import enum
 import re
 from dataclasses import dataclass
@@ -53,25 +54,12 @@ _HEX_UPPER = frozenset(b"0123456789ABCDEF")
 
 
 # --- CRC and the remote-control key --------------------------------------------
-def _make_table() -> tuple[int, ...]:
-    table = []
-    for byte in range(256):
-        reg = byte << 8
-        for _ in range(8):
-            reg = ((reg << 1) ^ 0x1021) if reg & 0x8000 else (reg << 1)
-        table.append(reg & 0xFFFF)
-    return tuple(table)
-
-
-_CRC_TABLE = _make_table()
-
-
 def crc16(data: bytes) -> int:
-    """CRC-16/CCITT-FALSE: poly 0x1021, init 0xFFFF, no reflection, no final xor."""
-    reg = 0xFFFF
-    for byte in data:
-        reg = ((reg << 8) & 0xFFFF) ^ _CRC_TABLE[(reg >> 8) ^ byte]
-    return reg
+    """CRC-16/CCITT-FALSE: poly 0x1021, init 0xFFFF, no reflection, no final xor.
+
+    binascii's CRC-CCITT (XMODEM's, in C) is that CRC when started at 0xFFFF;
+    a table loop in Python cost ~6 us per INF reply, on every frame both ways."""
+    return binascii.crc_hqx(data, 0xFFFF)
 
 
 def crc_text(text: str) -> str:
@@ -90,6 +78,7 @@ def remote_key(serial: str) -> str:
 # is checked, and a test of each character costs more than the rest of the encoding)
 _FIELD_TEXT = re.compile(r"[\x20\x22-\x5d\x5f-\x7b\x7d\x7e]*")
 _FRAME_TEXT = re.compile(rb"[\x20-\x7b\x7d\x7e]*")     # printable ASCII but '|'
+_JOINED_TEXT = re.compile(r"[\x20\x22-\x7b\x7d\x7e]*")   # fields joined by '^': no '!', no '|'
 
 
 def _field_ok(text: str) -> bool:
@@ -120,12 +109,20 @@ def encode_frame(fields: Sequence[str]) -> bytes:
     fields = tuple(fields)
     if not fields or not fields[0]:
         raise ValueError("an Asena frame needs a non-empty command name as its first field")
-    for field in fields:
-        if not isinstance(field, str) or not _field_ok(field):
-            raise ValueError(
-                f"Asena field {field!r}: only printable ASCII without '!', '^', '|' is allowed")
-    text = FIELD_SEP.join(fields)
-    frame = f"!{text}|{crc_text(text)}\r".encode("ascii")
+    # One check of the joined text (fields may not hold '^': the count says so) instead of
+    # one per field: the INF reply has 14; the message of a bad field names the field.
+    try:
+        text = FIELD_SEP.join(fields)
+    except TypeError:
+        text = None
+    if (text is None or _JOINED_TEXT.fullmatch(text) is None
+            or text.count(FIELD_SEP) != len(fields) - 1):
+        for field in fields:
+            if not isinstance(field, str) or not _field_ok(field):
+                raise ValueError(
+                    f"Asena field {field!r}: only printable ASCII without '!', '^', '|' is allowed")
+    body = text.encode("ascii")
+    frame = b"!%s|%04X\r" % (body, crc16(body))
     if len(frame) > MAX_FRAME_BYTES:
         raise ValueError(f"Asena frame of {len(frame)} bytes exceeds {MAX_FRAME_BYTES}")
     return frame
@@ -260,16 +257,34 @@ TIME_REMAINING_OVER_24H = "24+"
 def parse_decimal(text: str, places: int) -> float | None:
     """A plain decimal (`12`, `12.0`, `3.456`, `-50.00`) rounded half-up to
     `places`; None for anything else (NaN, inf, exponents, signs, spaces...)."""
-    if not _DECIMAL.fullmatch(text):
+    match = _DECIMAL.fullmatch(text)
+    if not match:
         return None
+    decimals = match.group(1)
+    if decimals is None or len(decimals) - 1 <= places:
+        # nothing to round: float() reads the same decimal value as Decimal would
+        return float(text) + 0.0    # + 0.0 turns -0.0 into 0.0
     value = Decimal(text).quantize(Decimal(1).scaleb(-places), rounding=ROUND_HALF_UP)
-    return float(value) + 0.0    # + 0.0 turns -0.0 into 0.0
+    return float(value) + 0.0
 
 
 def format_decimal(value: float, places: int) -> str:
     """`value` with exactly `places` decimals, rounded half-up like parse_decimal."""
     if not isinstance(value, (int, float)) or not abs(value) < 1e9:   # also NaN, inf
         raise ValueError(f"cannot put {value!r} on the wire")
+    # Fast path, same result: round the shortest repr's digits half-up as text
+    # (Decimal costs ~1.3 us a number, and an INF reply carries three).
+    text = repr(float(value))
+    if "e" not in text and places > 0:
+        sign, digits = ("-", text[1:]) if text[0] == "-" else ("", text)
+        whole, _, fraction = digits.partition(".")
+        units = int(whole + fraction[:places].ljust(places, "0"))
+        if len(fraction) > places and fraction[places] >= "5":   # discarded part >= half: away from 0
+            units += 1
+        if units == 0:
+            sign = ""                                            # no "-0.00"
+        digits = str(units).rjust(places + 1, "0")
+        return f"{sign}{digits[:-places]}.{digits[-places:]}"
     try:
         exact = Decimal(repr(float(value))).quantize(
             Decimal(1).scaleb(-places), rounding=ROUND_HALF_UP)

@@ -444,7 +444,10 @@ class FakeAsena:
             self.clock.sleep(0.5)
             raise PumpTimeout(name, 0.5, 1)
 
-    def cycle(self, rate_mg_min):
+    def begin_cycle(self):
+        return False                 # the INF goes with the cycle
+
+    def cycle(self, rate_mg_min, t_s=None):
         self._check("REMOTE_CTRL")
         self.cycles.append(rate_mg_min)
         alarm = self.alarm_code != a.AsenaAlarm.NONE
@@ -452,7 +455,7 @@ class FakeAsena:
         return CycleResult(rate_mg_min, command, rate_mg_min * 6.0, rate_mg_min, False,
                            status_reply(alarm), ())
 
-    def keep_alive(self):
+    def keep_alive(self, t_s=None):
         self._check("REMOTE_CTRL")
         self.keep_alives += 1
         return a.RemoteCtrlReply(True)
