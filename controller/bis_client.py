@@ -57,6 +57,7 @@ from dataclasses import dataclass
 
 import serial
 
+from controller import serial_port
 from controller.bis_sample import BisSample
 from protocol import bis_ascii as ba
 from protocol import bis_binary as bb
@@ -113,6 +114,7 @@ class BisClient:
         self.version: ba.VersionLine | None = None          # ASCII, if a VERSION record came
         self.software_version: str | None = None            # ASCII, from S_HDR3
         self._ser = None
+        self._port = None                                   # controller.serial_port over _ser
         self._fd: int | None = None
         self._pending_loss: BisPortLost | None = None
         self._want_revision = False
@@ -147,6 +149,7 @@ class BisClient:
             self._fd = self._ser.fileno()
         except (AttributeError, OSError, ValueError):
             self._fd = None      # a pyserial URL without a descriptor (loop://)
+        self._port = serial_port.wrap(self._ser)
 
     def connect(self, revision_info: bool = False) -> None:
         """Open the port if needed and send the start request (see the module docstring)."""
@@ -206,7 +209,7 @@ class BisClient:
                 self._ser.close()
             except (serial.SerialException, OSError):
                 pass
-        self._ser = None
+        self._ser = self._port = None
         self._fd = None
 
     def _request(self, request: bb.HostRequest) -> bytes:
@@ -262,8 +265,7 @@ class BisClient:
         total = 0
         while total < MAX_READ_PER_CALL:
             try:
-                waiting = self._ser.in_waiting
-                data = self._ser.read(max(1, min(waiting, MAX_READ_PER_CALL - total)))
+                data = self._port.read(None)      # what is there, without waiting
             except (serial.SerialException, OSError) as error:
                 self._drop_port()
                 self._pending_loss = BisPortLost(

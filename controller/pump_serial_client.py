@@ -50,13 +50,12 @@ Never imports emulators/.
 """
 from __future__ import annotations
 
-import os
-import select
 import time
 from dataclasses import dataclass
 
 import serial
 
+from controller import serial_port
 from controller.pump_units import PumpRateUnits
 from protocol import asena as a
 from protocol.asena import ErrorCode
@@ -64,7 +63,6 @@ from protocol.links import ASENA_BAUD, LinkError, open_serial
 
 READ_SLICE_S = 0.02     # granularity of the reply wait (a read returns as soon as bytes arrive)
 KEEPALIVE_FRACTION = 0.25   # keep-alive at least every quarter of the pump's watchdog (bus time)
-_READ_BYTES = 4096
 
 
 class PumpCommError(Exception):
@@ -155,7 +153,7 @@ class AsenaPumpClient:
         self.timeouts = 0
         self.keepalive_t_s: float | None = None   # bus time of the last keep-alive answered
         self._ser = None
-        self._port = None               # _FdPort or _PyserialPort over self._ser
+        self._port = None               # controller.serial_port: FdPort or PyserialPort over self._ser
         self._status_due: float | None = None   # begin_cycle() sent INF: its reply is due by then
         self._decoder = a.AsenaDecoder()
 
@@ -170,7 +168,7 @@ class AsenaPumpClient:
                 self._ser = open_serial(self.port, self.baudrate, timeout_s=READ_SLICE_S)
             except LinkError as error:
                 raise PumpPortLost(self.port, str(error)) from error
-            self._port = _FdPort(self._ser) if _FdPort.fits(self._ser) else _PyserialPort(self._ser)
+            self._port = serial_port.wrap(self._ser)
             self._decoder = a.AsenaDecoder()
 
     def _drop_port(self) -> None:
@@ -418,68 +416,6 @@ class AsenaPumpClient:
     def _lost(self, error) -> None:
         self._drop_port()
         raise PumpPortLost(self.port, f"{error} (device restarted? use reopen())") from error
-
-
-class _FdPort:
-    """A serial device (a tty: a pty, a USB adapter) read and written through its
-    file descriptor: one poll, one read and one write per exchange (pyserial's
-    wrappers add a select and an ioctl to each). Raises OSError / SerialException
-    when the device has gone."""
-
-    @staticmethod
-    def fits(ser) -> bool:
-        # pyserial's posix Serial itself (its fd non-blocking); not URL ports (loop://, socket://,
-        # which have none) nor subclasses such as spy://, which must see every byte
-        return type(ser) is serial.Serial and isinstance(getattr(ser, "fd", None), int)
-
-    def __init__(self, ser):
-        self.fd = ser.fd
-        self._poll = select.poll()
-        self._poll.register(self.fd, select.POLLIN)
-
-    def read(self, deadline: float | None) -> bytes:
-        """What has arrived, waiting until `deadline` (monotonic) for the first byte;
-        None: do not wait."""
-        timeout_ms = 0 if deadline is None else max(0, int((deadline - time.monotonic()) * 1000) + 1)
-        if not self._poll.poll(timeout_ms):
-            return b""
-        try:
-            data = os.read(self.fd, _READ_BYTES)
-        except BlockingIOError:
-            return b""
-        if not data:    # readable but nothing: the other end closed (as pyserial reports it)
-            raise serial.SerialException("device reports readiness to read but returned no data "
-                                         "(device disconnected?)")
-        return data
-
-    def write(self, data: bytes, deadline: float) -> bool:
-        """All of `data`, or False if the device would not take it before `deadline`."""
-        view = memoryview(data)
-        while view:
-            try:
-                view = view[os.write(self.fd, view):]
-            except BlockingIOError:
-                left_ms = int((deadline - time.monotonic()) * 1000)
-                if left_ms <= 0 or not select.select([], [self.fd], [], left_ms / 1000)[1]:
-                    return False
-        return True
-
-
-class _PyserialPort:
-    """Any other pyserial port (a URL such as socket:// or loop://), through its API."""
-
-    def __init__(self, ser):
-        self.ser = ser
-
-    def read(self, deadline: float | None) -> bytes:
-        waiting = self.ser.in_waiting
-        if waiting or deadline is None:
-            return self.ser.read(waiting) if waiting else b""
-        return self.ser.read(1) + self.ser.read(self.ser.in_waiting)
-
-    def write(self, data: bytes, _deadline: float) -> bool:
-        self.ser.write(data)
-        return True
 
 
 def _answers(reply, frame: a.AsenaFrame, name: str) -> bool:

@@ -1,0 +1,85 @@
+"""A serial port as the controller's drivers read and write it: through its file
+descriptor where it has one (a tty: a pty, a USB adapter), else through pyserial.
+
+    port = wrap(ser)               # ser: an open pyserial port (timeout 0)
+    data = port.read(None)         # what is there now, b"" if nothing
+    data = port.read(deadline)     # waiting until `deadline` (monotonic) for the first byte
+    port.write(data, deadline)     # False: the device would not take it in time
+
+Both raise OSError / serial.SerialException when the device has gone.
+"""
+from __future__ import annotations
+
+import os
+import select
+import time
+
+import serial
+
+READ_BYTES = 4096
+
+
+def wrap(ser):
+    return FdPort(ser) if FdPort.fits(ser) else PyserialPort(ser)
+
+
+class FdPort:
+    """A serial device (a tty: a pty, a USB adapter) read and written through its
+    file descriptor: one poll, one read and one write per exchange (pyserial's
+    wrappers add a select and an ioctl to each). Raises OSError / SerialException
+    when the device has gone."""
+
+    @staticmethod
+    def fits(ser) -> bool:
+        # pyserial's posix Serial itself (its fd non-blocking); not URL ports (loop://, socket://,
+        # which have none) nor subclasses such as spy://, which must see every byte
+        return type(ser) is serial.Serial and isinstance(getattr(ser, "fd", None), int)
+
+    def __init__(self, ser):
+        self.fd = ser.fd
+        self._poll = select.poll()
+        self._poll.register(self.fd, select.POLLIN)
+
+    def read(self, deadline: float | None) -> bytes:
+        """What has arrived, waiting until `deadline` (monotonic) for the first byte;
+        None: do not wait."""
+        timeout_ms = 0 if deadline is None else max(0, int((deadline - time.monotonic()) * 1000) + 1)
+        if not self._poll.poll(timeout_ms):
+            return b""
+        try:
+            data = os.read(self.fd, READ_BYTES)
+        except BlockingIOError:
+            return b""
+        if not data:    # readable but nothing: the other end closed (as pyserial reports it)
+            raise serial.SerialException("device reports readiness to read but returned no data "
+                                         "(device disconnected?)")
+        return data
+
+    def write(self, data: bytes, deadline: float) -> bool:
+        """All of `data`, or False if the device would not take it before `deadline`."""
+        view = memoryview(data)
+        while view:
+            try:
+                view = view[os.write(self.fd, view):]
+            except BlockingIOError:
+                left_ms = int((deadline - time.monotonic()) * 1000)
+                if left_ms <= 0 or not select.select([], [self.fd], [], left_ms / 1000)[1]:
+                    return False
+        return True
+
+
+class PyserialPort:
+    """Any other pyserial port (a URL such as socket:// or loop://), through its API."""
+
+    def __init__(self, ser):
+        self.ser = ser
+
+    def read(self, deadline: float | None) -> bytes:
+        waiting = self.ser.in_waiting
+        if waiting or deadline is None:
+            return self.ser.read(waiting) if waiting else b""
+        return self.ser.read(1) + self.ser.read(self.ser.in_waiting)
+
+    def write(self, data: bytes, _deadline: float) -> bool:
+        self.ser.write(data)
+        return True
