@@ -27,12 +27,23 @@ and passes it as a data frame when DLC = 0. After answering ``< rawmode >``
 the hub holds that client's frames for 0.1 s (DEFAULT_HANDSHAKE_HOLD_S), since
 python-can fails its handshake if a frame shares the read of that ``< ok >``.
 
-Design: one thread, one selector, all sockets non-blocking. Each client has a
+Design: one selector, all sockets non-blocking. Each client has a
 bounded outbound queue of lines: a client that does not read loses its own
 frames (counted) and never stalls the hub or the others. Frames are stamped
 by a clock the hub is given (``clock()`` in seconds, default ``time.time``)
 once per batch read from a sender, so an embedding rig can stamp them with
-simulation time. Lines to raw clients are padded in front with blanks to 64
+simulation time.
+
+Two ways to run it. ``start()``/``stop()``: the hub serves in a thread of its
+own (``hil canbus``, tests). Embedded: ``open()``, then ``register(selector)``
+puts its sockets into the embedding loop's selector, and each pass of that
+loop calls ``flush()`` (queued lines go out, one send per client, and the log
+is written), waits at most ``timeout()`` (a handshake hold ending), and
+``service(ready)`` (accepts and reads); ``stop()`` closes it. Either way,
+``local_port()`` gives an in-process node (the embedding rig's own frames):
+what it sends is forwarded to the TCP clients and logged with no text or
+socket in between, and it receives what the others send, never its own
+frames (emulators/canbus_local.py wraps it as a python-can bus). Lines to raw clients are padded in front with blanks to 64
 bytes, so python-can's 1024-byte reads end between frames (see
 LINE_UNIT_BYTES). An optional candump ``.log`` tap (the format of
 ``candump -L`` and python-can's ``can.LogReader``) is written and flushed as
@@ -265,7 +276,68 @@ class _Client:
                            self.frames_dropped, self.malformed, len(self.out))
 
 
-_LISTENER = object()
+class LocalPort:
+    """A node inside the embedding process, on the segment like a raw-mode client.
+
+    ``send_frame`` / ``send_rtr`` put a frame on the segment: every raw client
+    (and every other local port) gets it, stamped and logged as if sent over
+    TCP. ``rx`` holds what the others send, oldest first, as tuples
+    ``(kind, can_id, extended, data_or_dlc, t_s)`` with kind ``"frame"``
+    (data bytes), ``"rtr"`` (the DLC) or ``"error"`` (the error class as
+    can_id, data bytes); it is bounded like a client's queue (the rest is
+    dropped and counted). Made by ``CanHub.local_port()``. With the hub in its
+    own thread, sends are handed to that thread and ``wait(timeout_s)`` blocks
+    until rx has something; embedded, sends take effect at once (stamped by the
+    hub's clock now) and nothing waits: the embedding loop serves the hub.
+    """
+
+    def __init__(self, hub: "CanHub", name: str):
+        self._hub = hub
+        self.name = name
+        self.rx: deque[tuple] = deque()
+        self.closed = False
+        self.frames_in = self.frames_out = self.frames_dropped = 0
+        self._ready = threading.Event()
+
+    def send_frame(self, can_id: int, data: bytes = b"", extended: bool | None = None) -> None:
+        """A data frame (0..8 bytes); ValueError for an id or length no classic CAN frame has."""
+        extended = _check_frame(can_id, extended, data)
+        self._hub._local_send(self, ("frame", can_id, extended, bytes(data)))
+
+    def send_rtr(self, can_id: int, dlc: int = 0, extended: bool | None = None) -> None:
+        """A remote frame asking for ``dlc`` bytes (0..8)."""
+        extended = _check_frame(can_id, extended, b"", dlc)
+        self._hub._local_send(self, ("rtr", can_id, extended, dlc))
+
+    def wait(self, timeout_s: float | None) -> bool:
+        """Threaded hub: wait until rx has something (True) or timeout_s passes. Embedded: no wait."""
+        if self.rx:
+            return True
+        if self._hub._thread is None or timeout_s == 0 or self.closed:
+            return False
+        self._ready.clear()
+        if self.rx:
+            return True
+        self._ready.wait(timeout_s)
+        return bool(self.rx)
+
+    def close(self) -> None:
+        """Leave the segment: nothing more is received or sent."""
+        self._hub._local_close(self)
+
+    def stats(self) -> ClientStats:
+        return ClientStats(self.name, RAW, self.frames_in, self.frames_out, self.frames_dropped, 0, len(self.rx))
+
+
+def _check_frame(can_id: int, extended: bool | None, data: bytes, dlc: int | None = None) -> bool:
+    extended = can_id > CAN_SFF_MASK if extended is None else bool(extended)
+    if not isinstance(can_id, int) or not 0 <= can_id <= (CAN_EFF_MASK if extended else CAN_SFF_MASK):
+        raise ValueError(f"can_id: out of range for a {'29' if extended else '11'}-bit id: {can_id!r}")
+    if len(data) > 8 or (dlc is not None and not (isinstance(dlc, int) and 0 <= dlc <= 8)):
+        raise ValueError("data/dlc: a classic CAN frame has 0..8 bytes")
+    return extended
+
+
 _WAKEUP = object()
 
 
@@ -274,9 +346,12 @@ class CanHub:
 
     ``CanHub(port=0).start()`` listens on a free port (``.port``) and serves in
     a background thread until ``stop()``; it is also a context manager. Stock
-    python-can clients connect with ``can.Bus(**hub.can_config)``.
+    python-can clients connect with ``can.Bus(**hub.can_config)``. Embedded in
+    another loop instead: ``open()``, ``register(selector)``, then per pass
+    ``flush()``, ``selector.select(timeout())``, ``service(ready)`` (see the
+    module docstring); ``stop()`` closes it.
 
-    ``clock`` is called from the hub's thread; ``queue_limit_frames`` bounds
+    ``clock`` is called from the serving thread; ``queue_limit_frames`` bounds
     each client's outbound queue (lines beyond it are dropped and counted).
     With ``any_channel`` every bus name is accepted in ``< open NAME >``;
     otherwise only ``channel``, as socketcand accepts only its configured buses.
@@ -317,23 +392,29 @@ class CanHub:
         self._clients: dict[socket.socket, _Client] = {}
         self._receivers: set[_Client] = set()   # clients in raw mode
         self._dirty: set[_Client] = set()       # clients with lines to send
-        self._injected: deque[tuple] = deque()  # frames from inject_*(), any thread
+        self._locals: list[LocalPort] = []      # in-process nodes (local_port())
+        self._injected: deque[tuple] = deque()  # frames from inject_*() and threaded local ports
         self._log_lines: list[bytes] = []
         self._log = None
         self._done = [0, 0, 0, 0]               # frames in/out/dropped, malformed of closed clients
         self._injected_count = 0
         self._clients_total = 0
         self._stopping = False
+        self._opened = False
+        self._closed = False
         self._thread: threading.Thread | None = None
         self._sel: selectors.BaseSelector | None = None
+        self._own_sel = False                   # True: the threaded mode's selector, closed with the hub
+        self._listener_key = object()           # this hub's listener, in a shared selector
+        self._wake_r: socket.socket | None = None
         self._wake_w: socket.socket | None = None
 
     # --- life cycle ---
 
-    def start(self) -> "CanHub":
-        """Bind, open the log, and serve in a background thread. Raises OSError if it cannot."""
-        if self._thread is not None:
-            raise RuntimeError("the hub is already started")
+    def open(self) -> "CanHub":
+        """Bind and open the log, serving nothing yet (embedded use). Raises OSError if it cannot."""
+        if self._opened:
+            raise RuntimeError("the hub is already open")
         listener = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
         try:
             listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
@@ -347,11 +428,29 @@ class CanHub:
             raise
         self._listener = listener
         self._port = listener.getsockname()[1]
+        self._opened = True
+        return self
+
+    def register(self, selector: selectors.BaseSelector) -> None:
+        """Embedded: the hub's sockets go into ``selector`` (their keys' data are the hub's own
+        objects: pass the whole ready list to ``service``, it takes its keys and ignores the rest)."""
+        if not self._opened or self._closed:
+            raise RuntimeError("register() needs an open hub: call open() first")
+        if self._sel is not None:
+            raise RuntimeError("the hub is already registered in a selector")
+        self._sel = selector
+        selector.register(self._listener, selectors.EVENT_READ, self._listener_key)
+
+    def start(self) -> "CanHub":
+        """Bind, open the log, and serve in a background thread. Raises OSError if it cannot."""
+        if self._thread is not None or self._opened:
+            raise RuntimeError("the hub is already started")
+        self.open()
         self._wake_r, self._wake_w = socket.socketpair()
         self._wake_r.setblocking(False)
         self._wake_w.setblocking(False)
-        self._sel = selectors.DefaultSelector()
-        self._sel.register(listener, selectors.EVENT_READ, _LISTENER)
+        self.register(selectors.DefaultSelector())
+        self._own_sel = True
         self._sel.register(self._wake_r, selectors.EVENT_READ, _WAKEUP)
         self._thread = threading.Thread(target=self._run, name=f"canbus:{self._port}", daemon=True)
         self._thread.start()
@@ -359,11 +458,15 @@ class CanHub:
 
     def stop(self, timeout_s: float = 5.0) -> None:
         """Stop serving, close every connection, flush and close the log."""
-        if self._thread is None:
-            return
-        self._stopping = True
-        self._wake()
-        self._thread.join(timeout_s)
+        if self._thread is not None:
+            self._stopping = True
+            self._wake()
+            self._thread.join(timeout_s)
+        elif self._opened and not self._closed:
+            try:
+                self.flush()            # what is queued goes out if the sockets take it now
+            finally:
+                self._shutdown()
 
     def __enter__(self) -> "CanHub":
         return self.start()
@@ -384,7 +487,9 @@ class CanHub:
 
     @property
     def running(self) -> bool:
-        return self._thread is not None and self._thread.is_alive()
+        if self._thread is not None:
+            return self._thread.is_alive()
+        return self._opened and not self._closed
 
     @property
     def stats(self) -> HubStats:
@@ -392,70 +497,119 @@ class CanHub:
             clients = list(self._clients.values())
             done = list(self._done)
             total = self._clients_total
+            ports = list(self._locals)
         per = tuple(c.stats() for c in clients)
+        per_local = tuple(p.stats() for p in ports)
+        every = per + per_local
         return HubStats(
-            frames_in=done[0] + self._injected_count + sum(c.frames_in for c in per),
-            frames_out=done[1] + sum(c.frames_out for c in per),
-            frames_dropped=done[2] + sum(c.frames_dropped for c in per),
+            frames_in=done[0] + self._injected_count + sum(c.frames_in for c in every),
+            frames_out=done[1] + sum(c.frames_out for c in every),
+            frames_dropped=done[2] + sum(c.frames_dropped for c in every),
             malformed=done[3] + sum(c.malformed for c in per),
-            clients=len(per), clients_total=total, per_client=per)
+            clients=len(per), clients_total=total, per_client=every)
 
-    # --- frames from the embedding process (any thread) ---
+    # --- frames from the embedding process ---
+
+    def local_port(self, name: str = "local") -> LocalPort:
+        """An in-process node on the segment (see LocalPort); from the serving thread, or before start()."""
+        port = LocalPort(self, name)
+        with self._lock:
+            self._locals.append(port)
+        return port
+
+    def _local_send(self, port: LocalPort, item: tuple) -> None:
+        if port.closed or self._closed:
+            raise OSError("the local CAN port is closed")
+        if self._thread is not None:    # the hub's thread stamps and forwards it
+            self._injected.append(item + (port,))
+            self._wake()
+            return
+        self._forward_items([item], port)
+
+    def _local_close(self, port: LocalPort) -> None:
+        port.closed = True
+        port._ready.set()
+        with self._lock:
+            if port in self._locals:
+                self._locals.remove(port)
+                self._done[0] += port.frames_in
+                self._done[1] += port.frames_out
+                self._done[2] += port.frames_dropped
 
     def inject_frame(self, can_id: int, data: bytes = b"", extended: bool | None = None,
                      remote: bool = False, dlc: int | None = None) -> None:
-        """Put a frame on the segment as if from a node with no connection: every raw client gets it."""
+        """Put a frame on the segment as if from a node with no connection: every raw client
+        (and local port) gets it. Any thread; embedded, it goes out at the next flush()."""
         extended = can_id > CAN_SFF_MASK if extended is None else extended
         if not 0 <= can_id <= (CAN_EFF_MASK if extended else CAN_SFF_MASK):
             raise ValueError(f"can_id: out of range for a {'29' if extended else '11'}-bit id: {can_id:#x}")
         data = bytes(data)
         if len(data) > 8 or (dlc is not None and not 0 <= dlc <= 8):
             raise ValueError("data/dlc: a classic CAN frame has 0..8 bytes")
-        self._injected.append(("rtr", can_id, extended, len(data) if dlc is None else dlc) if remote
-                              else ("frame", can_id, extended, data))
+        self._injected.append(("rtr", can_id, extended, len(data) if dlc is None else dlc, None) if remote
+                              else ("frame", can_id, extended, data, None))
         self._wake()
 
     def inject_error_frame(self, error_class: int = CAN_ERR_BUSERROR, data: bytes = bytes(8)) -> None:
         """An error frame (socketcand ``< error CLASS SEC.USEC >``); python-can sees ``is_error_frame``."""
-        self._injected.append(("error", error_class, bytes(data)))
+        self._injected.append(("error", error_class, True, bytes(data), None))
         self._wake()
 
     def _wake(self) -> None:
         if self._wake_w is None:
-            return  # not started: injected frames wait for the first wake-up
+            return  # embedded, or not started: injected frames wait for the next flush
         try:
             self._wake_w.send(b"x")
         except OSError:
             pass  # already woken (buffer full), or closed
 
-    # --- the loop ---
+    # --- the loop: a thread of its own, or the passes of an embedding loop ---
 
     def _run(self) -> None:
         sel = self._sel
         try:
             while not self._stopping:
-                for key, mask in sel.select(self._hold_timeout()):
-                    what = key.data
-                    if what is _LISTENER:
-                        self._accept()
-                    elif what is _WAKEUP:
-                        try:
-                            self._drain_wakeup()
-                        except Exception:  # e.g. the given clock failed: lose the injected frames only
-                            self._injected.clear()
-                    elif not what.closed:
-                        try:
-                            if mask & selectors.EVENT_READ:
-                                self._read(what)
-                            if mask & selectors.EVENT_WRITE and not what.closed:
-                                self._flush(what)
-                        except Exception:  # a bug must cost one client, not the segment
-                            what.malformed += 1
-                            self._close(what)
-                self._flush_dirty()
-                self._write_log()
+                self.service(sel.select(self._hold_timeout()))
+                self.flush()
         finally:
             self._shutdown()
+
+    def timeout(self) -> float | None:
+        """Embedded: the longest the loop may wait before the next pass (a handshake hold
+        ending), None for no limit."""
+        return self._hold_timeout() if self._dirty else None
+
+    def service(self, ready) -> None:
+        """Handle the hub's ready keys in ``ready`` (``selector.select()``'s list; other keys
+        are ignored): accept connections, read commands, queue the frames for the others."""
+        for key, mask in ready:
+            what = key.data
+            if what is self._listener_key:
+                self._accept()
+            elif what is _WAKEUP:
+                self._drain_wakeup()
+            elif type(what) is _Client and not what.closed and self._clients.get(key.fileobj) is what:
+                try:
+                    if mask & selectors.EVENT_READ:
+                        self._read(what)
+                    if mask & selectors.EVENT_WRITE and not what.closed:
+                        self._flush(what)
+                except Exception:  # a bug must cost one client, not the segment
+                    what.malformed += 1
+                    self._close(what)
+
+    def flush(self) -> None:
+        """Send each client what is queued for it (one send per client, held clients excepted)
+        and write the log."""
+        if self._injected:
+            try:
+                self._drain_injected()
+            except Exception:  # e.g. the given clock failed: lose the injected frames only
+                self._injected.clear()
+        if self._dirty:
+            self._flush_dirty()
+        if self._log_lines:
+            self._write_log()
 
     def _hold_timeout(self) -> float | None:
         held = [c.hold_until for c in self._dirty if c.hold_until]
@@ -492,26 +646,42 @@ class CanHub:
                 pass
         except (BlockingIOError, InterruptedError, OSError):
             pass
-        if not self._injected:
-            return
-        stamp = stamp_text(self._clock())
-        lines, logs = [], []
+
+    def _drain_injected(self) -> None:
+        """Injected frames and (threaded) local ports' frames, in the order they came, one stamp."""
+        items: list[tuple] = []
+        sender = None
         while self._injected:
             item = self._injected.popleft()
-            if item[0] == "frame":
-                _, can_id, extended, data = item
-                lines.append(frame_line(can_id, extended, data, stamp).rjust(LINE_UNIT_BYTES))
-                logs.append(log_line(self._channel_b, can_id, extended, data, stamp))
-            elif item[0] == "rtr":
-                _, can_id, extended, dlc = item
-                lines.append(rtr_line(can_id, extended, dlc, stamp).rjust(LINE_UNIT_BYTES))
-                logs.append(log_rtr_line(self._channel_b, can_id, extended, dlc, stamp))
+            if item[4] is not sender and items:   # a run from one sender is forwarded together
+                self._forward_items(items, sender)
+                items = []
+            sender = item[4]
+            items.append(item[:4])
+        if items:
+            self._forward_items(items, sender)
+
+    def _forward_items(self, items: list[tuple], sender: LocalPort | None) -> None:
+        """Frames as tuples (kind, id_or_class, extended, data_or_dlc): stamp, forward, log."""
+        t_s = self._clock()
+        stamp = stamp_text(t_s)
+        channel = self._channel_b
+        lines, logs = [], []
+        for kind, can_id, extended, value in items:
+            if kind == "frame":
+                lines.append(frame_line(can_id, extended, value, stamp).rjust(LINE_UNIT_BYTES))
+                logs.append(log_line(channel, can_id, extended, value, stamp))
+            elif kind == "rtr":
+                lines.append(rtr_line(can_id, extended, value, stamp).rjust(LINE_UNIT_BYTES))
+                logs.append(log_rtr_line(channel, can_id, extended, value, stamp))
             else:
-                _, error_class, data = item
-                lines.append(error_line(error_class, stamp).rjust(LINE_UNIT_BYTES))
-                logs.append(log_error_line(self._channel_b, error_class, data, stamp))
-        self._injected_count += len(lines)
-        self._forward(lines, logs, None)
+                lines.append(error_line(can_id, stamp).rjust(LINE_UNIT_BYTES))
+                logs.append(log_error_line(channel, can_id, value, stamp))
+        if sender is None:
+            self._injected_count += len(lines)
+        else:
+            sender.frames_in += len(lines)
+        self._forward(lines, logs, sender, items, t_s, stamp)
 
     def _read(self, client: _Client) -> None:
         try:
@@ -535,7 +705,9 @@ class CanHub:
         client.malformed += garbage
         lines: list[bytes] = []
         logs: list[bytes] = []
+        items: list[tuple] | None = [] if self._locals else None   # for the local ports
         stamp = None
+        t_s = 0.0
         log = self._log is not None
         channel = self._channel_b
         for body in bodies:
@@ -547,22 +719,28 @@ class CanHub:
                     client.malformed += 1   # socketcand: a syntax error, no answer
                     continue
                 if stamp is None:
-                    stamp = stamp_text(self._clock())
+                    t_s = self._clock()
+                    stamp = stamp_text(t_s)
                 can_id, extended, payload = frame
                 lines.append(frame_line(can_id, extended, payload, stamp).rjust(LINE_UNIT_BYTES))
                 if log:
                     logs.append(log_line(channel, can_id, extended, payload, stamp))
+                if items is not None:
+                    items.append(("frame", can_id, extended, payload))
             elif command == b"sendrtr" and client.mode != NOBUS:
                 frame = parse_sendrtr(tokens)
                 if frame is None:
                     client.malformed += 1
                     continue
                 if stamp is None:
-                    stamp = stamp_text(self._clock())
+                    t_s = self._clock()
+                    stamp = stamp_text(t_s)
                 can_id, extended, dlc = frame
                 lines.append(rtr_line(can_id, extended, dlc, stamp).rjust(LINE_UNIT_BYTES))
                 if log:
                     logs.append(log_rtr_line(channel, can_id, extended, dlc, stamp))
+                if items is not None:
+                    items.append(("rtr", can_id, extended, dlc))
             elif command == b"echo" and len(tokens) == 1:
                 self._reply(client, b"< echo >".rjust(LINE_UNIT_BYTES) if client.mode == RAW else b"< echo >")
             elif command == b"open" and client.mode == NOBUS and len(tokens) == 2:
@@ -592,7 +770,7 @@ class CanHub:
                 self._reply(client, _UNKNOWN)
         if lines:
             client.frames_in += len(lines)
-            self._forward(lines, logs, client)
+            self._forward(lines, logs, client, items, t_s, stamp)
 
     def _reply(self, client: _Client, line: bytes) -> None:
         # A client that floods commands without reading loses answers, not memory.
@@ -601,9 +779,13 @@ class CanHub:
             if not client.want_write:
                 self._dirty.add(client)
 
-    def _forward(self, lines: list[bytes], logs: list[bytes], sender: _Client | None) -> None:
+    def _forward(self, lines: list[bytes], logs: list[bytes], sender, items: list[tuple] | None = None,
+                 t_s: float = 0.0, stamp: bytes = b"") -> None:
         n = len(lines)
         limit = self._limit
+        if self._locals and items:
+            # the time a socketcand client would read from the line's text
+            self._deliver_local(items, float(stamp) if stamp else t_s, sender)
         for client in self._receivers:
             if client is sender:
                 continue
@@ -621,6 +803,20 @@ class CanHub:
                 self._dirty.add(client)
         if logs and self._log is not None:
             self._log_lines.extend(logs)
+
+    def _deliver_local(self, items: list[tuple], t_s: float, sender) -> None:
+        limit = self._limit
+        threaded = self._thread is not None
+        for port in self._locals:
+            if port is sender or port.closed:
+                continue
+            room = max(limit - len(port.rx), 0)
+            taken = items if room >= len(items) else items[:room]
+            port.rx.extend(item + (t_s,) for item in taken)
+            port.frames_out += len(taken)
+            port.frames_dropped += len(items) - len(taken)
+            if threaded and taken:
+                port._ready.set()
 
     def _flush_dirty(self) -> None:
         if not self._dirty:
@@ -699,12 +895,22 @@ class CanHub:
             self._done[3] += client.malformed
 
     def _shutdown(self) -> None:
+        self._closed = True
         for client in list(self._clients.values()):
             self._close(client)
+        for port in list(self._locals):
+            port.close()
         self._write_log()
+        if self._sel is not None and not self._own_sel:   # the embedding loop's selector stays open
+            try:
+                self._sel.unregister(self._listener)
+            except (KeyError, ValueError):
+                pass
         for sock in (self._listener, self._wake_r, self._wake_w):
-            sock.close()
-        self._sel.close()
+            if sock is not None:
+                sock.close()
+        if self._own_sel:
+            self._sel.close()
         if self._log is not None:
             self._log.close()
 

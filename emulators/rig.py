@@ -1,7 +1,7 @@
 """The rig: the patient and the device emulators under one clock.
 
 One process, one thread for the devices (the embedded CAN hub, when no bus
-is configured, runs its own thread). Simulation time advances in ticks of
+is configured, is served by the same loop). Simulation time advances in ticks of
 Ts = 1 s. The order of a tick (see also ../shared/DESIGN.md, "Time"):
 
 0. the fault timeline (emulators/faults.py) starts and ends faults and lets
@@ -61,6 +61,8 @@ TIME_PERIOD_TICKS = 60
 # slept to its deadline started ~1 ms late (hil bench). 2 ms of polling a tick is 0.2 % of
 # a core at speed 1.
 REALTIME_POLL_S = 0.002
+# Lockstep: once the host took control, the first tick waits for this much quiet (wall s).
+SETTLE_QUIET_S = 0.1
 CLOCKS = ("lockstep", "realtime")
 PUMP_FACES = ("can", "serial", "both", "none")
 BIS_MODES = ("binary", "ascii")
@@ -139,9 +141,10 @@ def can_time_message(t_s: float) -> can.Message:
 
 class TickBatch:
     """One TCP segment for a tick's frames (TIME, SYNC, TPDOs, heartbeat) on a bus that is
-    python-can's socketcand client (the embedded hub): TCP_CORK while they are sent, so
-    the hub and the controller wake once a tick instead of once a frame. The frames and
-    their order are unchanged; any other bus is left alone."""
+    python-can's socketcand client (a configured hub, e.g. `hil canbus`): TCP_CORK while
+    they are sent, so the hub and the controller wake once a tick instead of once a frame.
+    The frames and their order are unchanged; any other bus is left alone (the embedded
+    hub's local bus needs none: the hub sends what a serve pass queued in one go)."""
 
     def __init__(self, bus):
         # python-can keeps the socket in a name-mangled attribute (as pump_can.bus_fds reads it)
@@ -326,11 +329,17 @@ class Rig:
             from emulators.pump_can import CanopenPumpFace
             can_config = cfg.can
             if can_config is None:
+                # the hub in this loop (see _serve), stamping with simulation time; the rig's
+                # own node is in-process, the controller connects over TCP (socketcand)
                 from emulators.canbus import CanHub
+                from emulators.canbus_local import LocalCanBus
                 log_path = self.record_dir / "can.log" if self.record_dir else None
-                self.hub = CanHub(log_path=log_path, clock=self._bus_time).start()
+                self.hub = CanHub(log_path=log_path, clock=self._bus_time).open()
+                self.hub.register(self._selector)
                 can_config = dict(self.hub.can_config, tcp_tune=True)
-            self.bus = open_can(can_config)
+                self.bus = LocalCanBus(self.hub, name="rig")
+            else:
+                self.bus = open_can(can_config)
             self._tick_batch = TickBatch(self.bus)
             # the face gets the bus through the fault layer (its drop cable); SYNC/TIME do not
             self.can_face = CanopenPumpFace(self.faults.wrap_bus(self.bus), self.pump,
@@ -367,17 +376,35 @@ class Rig:
         signal.signal(signal.SIGINT, handler)
         signal.signal(signal.SIGTERM, handler)
 
-    def _serve(self, timeout_s: float | None) -> None:
-        """Wait up to timeout_s for input, then let every face handle what is there."""
+    def _serve(self, timeout_s: float | None) -> bool:
+        """Wait up to timeout_s for input, then let every face handle what is there.
+        Returns whether any input was there."""
+        hub = self.hub
+        if hub is not None:
+            hub.flush()     # what was queued since the last pass (a tick's frames) goes out together
+            hold_s = hub.timeout()
+            if hold_s is not None and (timeout_s is None or hold_s < timeout_s):
+                timeout_s = hold_s
         ready = self._selector.select(timeout_s)
         faces = {key.data for key, _ in ready} if ready else ()
+        if hub is not None and ready:
+            hub.service(ready)      # the controller's frames reach the face's bus before it looks
         for face in self.faces:
             if face in faces or face is self.can_face:  # python-can buffers frames itself
                 face.service(self.t_s)
+        if hub is not None:
+            hub.flush()             # the faces' answers, in one send per client
+        return bool(ready)
 
     def _wait_for_control(self) -> None:
         while not self._in_control and not self._stopping:
             self._serve(0.05)
+        # The host's start-up frames that follow its taking control (canopen: a read-back of
+        # the status word after NMT start) are answered before tick 0, not interleaved with
+        # its frames as TCP reads happen to split them: the record stays the same run to run.
+        deadline = time.monotonic() + self.config.window_limit_s
+        while not self._stopping and time.monotonic() < deadline and self._serve(SETTLE_QUIET_S):
+            pass
 
     def run(self) -> None:
         cfg = self.config
