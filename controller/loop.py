@@ -106,6 +106,9 @@ class CanPumpClient(Protocol):
 
     def wait_sync(self, timeout_s: float) -> int | None: ...
 
+    @property
+    def bus_closed(self) -> bool: ...         # the bus's other end closed (the rig has gone)
+
     def command_rate(self, rate_mg_min: float) -> float: ...
 
     @property
@@ -571,6 +574,8 @@ class ControlLoop:
             self._sleep(min(self.settings.sync_timeout_s, 0.1))
             return
         if sync is None:
+            if client.bus_closed:
+                self.stop("rig gone: CAN bus closed")
             return
         t_s = float(sync)
         self._last_sync_s = self._mono()

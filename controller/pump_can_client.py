@@ -1,9 +1,21 @@
 """The controller's driver for the syringe pump over CANopen (protocol/spec/canopen-pump.md).
 
-A stock canopen `RemoteNode` built from the EDS alone, on a `canopen.Network`
-with its normal Notifier thread. Time is the bus's: the SYNC count (one SYNC
-per simulation tick, Ts = 1 s), never the wall clock; the client's own
-heartbeat is produced on SYNC, not by canopen's wall-clock heartbeat thread.
+A stock canopen `RemoteNode` built from the EDS alone, on a `canopen.Network`.
+Time is the bus's: the SYNC count (one SYNC per simulation tick, Ts = 1 s),
+never the wall clock; the client's own heartbeat is produced on SYNC, not by
+canopen's wall-clock heartbeat thread.
+
+No reader thread: the caller's thread reads the bus (`bus.recv`) and hands
+every frame, in bus order, to the network's listeners (canopen's
+`Network.notify`: TPDO, EMCY, heartbeat and SDO-response subscribers), inside
+the calls that wait for something: `wait_sync`, `wait_status`, `connect`, any
+SDO transfer (the SDO client's `read_response` reads the bus while it waits,
+so `client.node.sdo[...]` works at any time), and `poll` / `emergencies`
+(what has arrived, without waiting). One thread at a time reads; a second
+thread that waits meanwhile is woken after each batch the first one read
+(the frames are the same stream either way), so nothing is lost or reordered.
+Between those calls frames wait in the socket, and `status` and the other
+properties show what was read up to the last call.
 
 Use, one control cycle per SYNC:
 
@@ -14,10 +26,12 @@ Use, one control cycle per SYNC:
         ...                               # read BIS, decide (client.status is this SYNC's)
         client.command_rate(rate_mg_min)  # exactly one RPDO1 per call, once per SYNC
 
-- The heartbeat is sent by `wait_sync` when it hands a SYNC to the control
-  loop (every `heartbeat_period_syncs`), so a loop that hangs stops the
-  heartbeat and the pump declares the controller lost (consumer time
-  `consumer_timeout_ms` of bus time, written to the pump's 0x1016 at connect).
+- The heartbeat is due when `wait_sync` hands a SYNC to the control loop
+  (every `heartbeat_period_syncs`) and leaves just before that cycle's RPDO,
+  in the same TCP segment on a socketcand bus (TCP_CORK around the two sends);
+  a cycle with no command sends it at the next `wait_sync`. A loop that hangs
+  stops the heartbeat and the pump declares the controller lost (consumer
+  time `consumer_timeout_ms` of bus time, written to the pump's 0x1016 at connect).
 - mg/min <-> ml/h uses the concentration READ FROM THE PUMP (0x2000) at connect.
 - `command_rate` sends START as a rising edge when the pump is not infusing and
   no stopping alarm is latched, `command_stop` holds STOP; `acknowledge_alarms`
@@ -27,11 +41,14 @@ Use, one control cycle per SYNC:
 - A silent pump: `pump_alive(now_sync)` is False once no heartbeat has been
   seen for more than `pump_timeout_syncs` SYNCs (default: two producer periods
   + 1, i.e. 3 SYNCs = 3 s of bus time with the pump's 1000 ms). If the SYNCs
-  stop too, `wait_sync` returns None after its wall-clock timeout.
+  stop too, `wait_sync` returns None after its wall-clock timeout; if the
+  bus's connection is closed (the rig ended: EOF on the socketcand socket) it
+  returns None at once, and then after at most DEAD_BUS_WAIT_S per call
+  (`bus_closed` tells it).
 - A pump reboot (boot-up seen again, or a heartbeat in PRE-OPERATIONAL after
   we started it) sets `pump_rebooted`; `reinitialise()` redoes the SDO
   configuration and NMT start. With `auto_reinitialise=True`, `wait_sync`
-  does it by itself on the next SYNC (SDO cannot run in the notifier thread).
+  does it by itself on the next SYNC.
 
 Never imports emulators/ (the controller is tested against the rig's wire only).
 """
@@ -39,7 +56,8 @@ from __future__ import annotations
 
 import logging
 import math
-import queue
+import select
+import socket
 import threading
 import time
 from dataclasses import dataclass
@@ -58,6 +76,8 @@ SYNC_PERIOD_S = 1.0          # simulation seconds per SYNC (the rig's Ts)
 DEFAULT_BOOTUP_WAIT_S = 1.0
 DEFAULT_SDO_TIMEOUT_S = 1.0
 DEFAULT_STATUS_WAIT_S = 0.05
+DEAD_BUS_WAIT_S = 0.1        # wall: one wait_sync on a closed bus (no spinning, no long block)
+MAX_FRAMES_PER_BATCH = 256   # frames read per turn at the bus before waiters look again
 _STOPPING_FLAGS = int(pp.STOPPING_ALARMS | pp.Alarm.COMMS_LOST)
 
 
@@ -167,12 +187,14 @@ class CanopenPumpClient:
         self.info: PumpInfo | None = None
         self.heartbeat_enabled = True      # tests/fault injection: False stops our heartbeat
         self.reinitialisations = 0
-        self.stats = {"syncs": 0, "syncs_skipped": 0, "tpdo_malformed": 0, "time_malformed": 0, "heartbeats_tx": 0, "rpdo_tx": 0, "bootups_seen": 0}
+        self.stats = {"syncs": 0, "syncs_skipped": 0, "tpdo_malformed": 0, "time_malformed": 0,
+                      "heartbeats_tx": 0, "rpdo_tx": 0, "bootups_seen": 0, "bus_errors": 0}
 
         self._lock = threading.Condition()
-        self._syncs: queue.SimpleQueue = queue.SimpleQueue()
         self._sync_count = -1               # count of the latest SYNC seen (first SYNC = 0)
+        self._handed_sync = -1              # the latest SYNC wait_sync returned
         self._last_heartbeat_sent_sync: int | None = None
+        self._heartbeat_due: int | None = None   # SYNC whose heartbeat goes with the next RPDO
         self._pump_heartbeat_sync: int | None = None
         self._pump_state: int | None = None
         self._ready = False
@@ -186,11 +208,28 @@ class CanopenPumpClient:
         self._pulses = pp.Command(0)
         self._setpoint_raw = 0
 
-        self.network = canopen.Network()
-        self.network.NOTIFIER_CYCLE = 0.1   # close() returns within 0.1 s
+        # Reading the bus (see the module's docstring): one reader at a time.
+        self._bus_cond = threading.Condition()
+        self._reader: int | None = None     # thread ident of the one reading the bus now
+        self._turns = 0                     # its nested turns (a handler that waits reads too)
+        self._bus_closed = False
+        self._drained = False               # python-can's buffer was found empty by the last read
+
+        self.network = canopen.Network()   # never network.connect(): no Notifier thread
         self.network.bus = open_can(can_config)
+        # python-can's socketcand client keeps its TCP socket in a name-mangled attribute
+        # (the rig's pump_can.bus_fds reads it the same way). With it: EOF is seen at
+        # once, and TCP_CORK puts the heartbeat and the RPDO in one segment. Without it
+        # (python-can renamed it, or another interface) bus.recv waits as usual.
+        sock = getattr(self.network.bus, "_SocketCanDaemonBus__socket", None)
+        self._sock = sock if isinstance(sock, socket.socket) else None
+        self._cork_ok = self._sock is not None and hasattr(socket, "TCP_CORK")
         self.node = canopen.RemoteNode(self.node_id, str(eds_path))
         self.node.sdo.RESPONSE_TIMEOUT = sdo_timeout_s
+        # SDO answers are read by the thread waiting for them (canopen's read_response
+        # would wait on a queue that only a Notifier thread fills)
+        self._canopen_read_response = self.node.sdo.read_response
+        self.node.sdo.read_response = self._read_sdo_response
         self.network.add_node(self.node)
         self.node.nmt.add_heartbeat_callback(self._on_pump_heartbeat)
         self.node.emcy.add_callback(self._on_emcy)
@@ -202,12 +241,11 @@ class CanopenPumpClient:
         for number, pdo in self.node.tpdo.map.items():
             pdo.add_callback(lambda pdo, number=number: self._on_tpdo(number, pdo))
         self._rpdo = self.node.rpdo[1]
-        self.network.connect()              # the Notifier, on the bus opened above
 
     # ----- bring-up ------------------------------------------------------------------
     def connect(self) -> PumpInfo:
         """Find the pump, read its configuration, arm its consumer heartbeat, start it."""
-        if not self._seen_pump.wait(self.bootup_wait_s):
+        if not self._run_bus_until(self._seen_pump.is_set, self.bootup_wait_s):
             # The rig produces heartbeats in simulation time, and in lockstep its
             # clock waits for a controller: a silent pump may still answer SDO.
             log.info("no boot-up or heartbeat from node %d within %.1f s; trying SDO",
@@ -250,6 +288,7 @@ class CanopenPumpClient:
             self._ready = True
         self.node.nmt.state = "OPERATIONAL"
         self._send_heartbeat()           # the pump's monitoring starts with our first one
+        self._heartbeat_due = None       # this one stands for a heartbeat still due
         # Confirm: the pump handles frames in order, so this SDO answer comes
         # after it processed the NMT start (its heartbeat would wait for a SYNC).
         try:
@@ -270,25 +309,27 @@ class CanopenPumpClient:
     def wait_sync(self, timeout_s: float) -> int | None:
         """Wait for the next SYNC; return its count, or None after timeout_s (wall clock).
 
-        If the loop fell behind, the newest SYNC is returned (the others are
-        counted in stats["syncs_skipped"]). Before returning, our heartbeat is
-        sent when due, and the TPDOs of that SYNC are awaited briefly so that
-        `status` is this cycle's.
+        The frames are read here, in this thread. If the loop fell behind, the
+        newest SYNC that has arrived is returned (the others are counted in
+        stats["syncs_skipped"]). Before returning, the TPDOs of that SYNC are
+        awaited briefly (`status_wait_s`) so that `status` is this cycle's, and
+        our heartbeat is marked due: it leaves with the cycle's RPDO. A closed
+        bus returns None at once (`bus_closed`), and later calls then wait at
+        most DEAD_BUS_WAIT_S.
         """
-        try:
-            sync = self._syncs.get(timeout=timeout_s)
-        except queue.Empty:
+        self._flush_heartbeat()          # the last cycle sent no RPDO: its heartbeat goes now
+        if self._bus_closed:
+            time.sleep(max(0.0, min(timeout_s, DEAD_BUS_WAIT_S)))
             return None
-        while True:
-            try:
-                sync = self._syncs.get_nowait()
-                self.stats["syncs_skipped"] += 1
-            except queue.Empty:
-                break
+        if not self._run_bus_until(self._new_sync, timeout_s):
+            return None
+        sync = self._sync_count
+        self.stats["syncs_skipped"] += sync - self._handed_sync - 1
+        self._handed_sync = sync
         if self._ready and self.heartbeat_enabled and (
                 self._last_heartbeat_sent_sync is None
                 or sync - self._last_heartbeat_sent_sync >= self.heartbeat_period_syncs):
-            self._send_heartbeat(sync)
+            self._heartbeat_due = sync
         if self._rebooted and self.auto_reinitialise:
             try:
                 self.reinitialise()
@@ -297,6 +338,14 @@ class CanopenPumpClient:
         if self._pump_state == pp.NMT_OPERATIONAL:
             self.wait_status(sync, self.status_wait_s)
         return sync
+
+    def _new_sync(self) -> bool:
+        return self._sync_count > self._handed_sync
+
+    @property
+    def bus_closed(self) -> bool:
+        """The bus's connection was closed by the other end (or failed): no frame will come."""
+        return self._bus_closed
 
     def bus_time_unix_s(self, sync: int | None = None) -> float | None:
         """Bus time of a SYNC from the last TIME frame (TIME precedes its tick's SYNC)."""
@@ -341,10 +390,35 @@ class CanopenPumpClient:
                 self._pulses &= ~bit
         self._rpdo[pp.COMMAND_WORD.index].raw = word
         self._rpdo[pp.RATE_SETPOINT.index].raw = setpoint_raw
-        self._rpdo.transmit()
+        with self._lock:
+            heartbeat, self._heartbeat_due = self._heartbeat_due, None
+        if heartbeat is None:
+            self._rpdo.transmit()
+        else:
+            # One TCP segment for both (one wake-up of the hub and of the rig); the
+            # heartbeat first, as on the wire before: the pump sees it in this window.
+            self._cork(1)
+            try:
+                self._send_heartbeat(heartbeat)
+                self._rpdo.transmit()
+            finally:
+                self._cork(0)
         self._prev_word = word
         self._setpoint_raw = setpoint_raw
         self.stats["rpdo_tx"] += 1
+
+    def _cork(self, on: int) -> None:
+        if self._cork_ok:
+            try:
+                self._sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_CORK, on)
+            except OSError:     # the bus went away: its own send says so
+                self._cork_ok = False
+
+    def _flush_heartbeat(self) -> None:
+        with self._lock:
+            heartbeat, self._heartbeat_due = self._heartbeat_due, None
+        if heartbeat is not None and not self._bus_closed:
+            self._send_heartbeat(heartbeat)
 
     def _require_ready(self) -> PumpInfo:
         if not self._ready or self.info is None:
@@ -375,18 +449,17 @@ class CanopenPumpClient:
             error_register=v3.get(pp.ERROR_REGISTER.index))
 
     def wait_status(self, sync: int, timeout_s: float) -> PumpCanStatus | None:
-        """Wait until TPDO1-3 sent after SYNC `sync` have arrived; the status or None."""
-        deadline = time.monotonic() + timeout_s
-        with self._lock:
-            while not all(self._tpdo.get(n, (-1,))[0] >= sync for n in (1, 2, 3)):
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    return None
-                self._lock.wait(left)
+        """Read the bus until TPDO1-3 sent after SYNC `sync` have arrived; the status or None."""
+        def arrived():
+            tpdo = self._tpdo
+            return all(tpdo.get(n, (-1,))[0] >= sync for n in (1, 2, 3))
+        if not self._run_bus_until(arrived, timeout_s):
+            return None
         return self.status
 
     def emergencies(self) -> list[PumpEmergency]:
-        """EMCYs received since the last call (and clears the list)."""
+        """EMCYs received since the last call (and clears the list); reads what has arrived."""
+        self.poll()
         with self._lock:
             got, self._emergencies = self._emergencies, []
         return got
@@ -424,14 +497,142 @@ class CanopenPumpClient:
     def pump_nmt_state(self) -> int | None:
         return self._pump_state
 
-    # ----- notifier-thread callbacks (never SDO here) ----------------------------------
+    # ----- reading the bus ----------------------------------------------------------------
+    def poll(self) -> int:
+        """Read and hand on the frames that have arrived, without waiting; how many.
+        Nothing is read while another thread reads (it hands them on)."""
+        with self._bus_cond:
+            if self._bus_closed or not self._take_turn():
+                return 0
+        try:
+            return self._read_batch(0.0)
+        finally:
+            self._end_turn()
+
+    def _run_bus_until(self, done, timeout_s: float) -> bool:
+        """Read and hand on frames until done() or timeout_s (wall); returns done().
+
+        One thread reads at a time; the others wait and look at done() again
+        after each batch it handed on (their frames are the same stream)."""
+        deadline = time.monotonic() + timeout_s
+        cond = self._bus_cond
+        while True:
+            with cond:
+                while True:
+                    if done():
+                        return True
+                    left = deadline - time.monotonic()
+                    if self._bus_closed or left <= 0:
+                        return False
+                    if self._take_turn():
+                        break
+                    cond.wait(left)
+            try:
+                self._read_batch(left)
+            finally:
+                self._end_turn()
+
+    def _take_turn(self) -> bool:
+        """Become the bus's reader (with _bus_cond held); False if another thread is.
+        The reading thread may come back (a frame's handler that waits for SDO)."""
+        me = threading.get_ident()
+        if self._reader is None:
+            self._reader, self._turns = me, 1
+            return True
+        if self._reader == me:
+            self._turns += 1
+            return True
+        return False
+
+    def _end_turn(self) -> None:
+        with self._bus_cond:
+            self._turns -= 1
+            if self._turns == 0:
+                self._reader = None
+                self._bus_cond.notify_all()
+
+    def _read_batch(self, timeout_s: float) -> int:
+        """The next frame (waiting at most timeout_s), then those already here; handed on."""
+        msg = self._recv(timeout_s)
+        count = 0
+        while msg is not None:
+            for listener in self.network.listeners:   # as can.Notifier does
+                try:
+                    listener(msg)
+                except Exception:   # a subscriber's bug must not stop the reading
+                    log.exception("handling CAN frame 0x%X", msg.arbitration_id)
+            count += 1
+            if count >= MAX_FRAMES_PER_BATCH:
+                break
+            msg = self._recv(0.0)
+        return count
+
+    def _recv(self, timeout_s: float):
+        """One frame from the bus, or None after timeout_s (or at once when it closed)."""
+        bus = self.network.bus
+        if bus is None or self._bus_closed:
+            self._bus_closed = True
+            return None
+        sock = self._sock
+        try:
+            if sock is None:
+                return bus.recv(timeout_s)
+            # python-can's own buffer first, or what the socket holds now (skipped when
+            # the last look found nothing and no one read since: one syscall less)
+            if not self._drained or timeout_s <= 0:
+                msg = bus.recv(0.0)
+                self._drained = msg is None
+                if msg is not None or timeout_s <= 0:
+                    return msg
+            # python-can's bus.recv(timeout) spins at EOF (the socket reads as ready,
+            # recv gives b""): wait on the socket here and look for EOF when ready
+            deadline = time.monotonic() + timeout_s
+            while True:
+                left = deadline - time.monotonic()
+                if left <= 0 or not select.select((sock,), (), (), left)[0]:
+                    return None
+                msg = bus.recv(0.0)
+                self._drained = msg is None
+                if msg is not None or self._peer_closed(sock):
+                    return msg
+                # else part of a frame came: wait for the rest
+        except (can.CanError, OSError, ValueError) as error:
+            self._drained = False       # python-can may have kept frames parsed before it
+            self.stats["bus_errors"] += 1
+            if self.stats["bus_errors"] in (1, 100):
+                log.warning("CAN receive failed: %s", error)
+            if sock is None or not self._peer_closed(sock):
+                time.sleep(0.001)   # a failing bus: no busy loop
+            return None
+
+    def _read_sdo_response(self) -> bytes:
+        """canopen's SdoClient.read_response, reading the bus in this thread while it waits."""
+        sdo = self.node.sdo
+        if not self._run_bus_until(lambda: not sdo.responses.empty(), sdo.RESPONSE_TIMEOUT):
+            raise SdoCommunicationError("No SDO response received")
+        return self._canopen_read_response()     # there is one: canopen's checks (abort)
+
+    def _peer_closed(self, sock: socket.socket) -> bool:
+        try:
+            data = sock.recv(1, socket.MSG_PEEK | socket.MSG_DONTWAIT)
+        except (BlockingIOError, InterruptedError):
+            return False
+        except (OSError, ValueError):    # reset, or closed here
+            data = b""
+        if data:
+            return False
+        if not self._bus_closed:
+            log.warning("CAN bus closed by the other end (%s)", self.network.bus.channel_info
+                        if self.network.bus is not None else "closed")
+        self._bus_closed = True
+        return True
+
+    # ----- frame handlers (in the reading thread; never SDO here) ------------------------
     def _on_sync(self, can_id, data, timestamp) -> None:
         # DLC 0 by the profile; a counter byte, if any, is ignored
         with self._lock:
             self._sync_count += 1
-            sync = self._sync_count
         self.stats["syncs"] += 1
-        self._syncs.put(sync)
 
     def _on_time(self, can_id, data, timestamp) -> None:
         t_unix_s = pp.decode_time_of_day(bytes(data))
@@ -481,8 +682,9 @@ class CanopenPumpClient:
         self.stats["heartbeats_tx"] += 1
 
     def close(self) -> None:
-        """Stop the notifier and shut the bus; idempotent."""
+        """Shut the bus; idempotent."""
         self._ready = False
+        self._bus_closed = True          # a wait in another thread ends instead of spinning
         if self.network.bus is not None:
             try:
                 self.network.disconnect()

@@ -140,6 +140,7 @@ class FakeCanPump:
         self.rebooted = False
         self.flags = 0
         self.closed = False
+        self.bus_closed = False
 
     def connect(self):
         return {"concentration_mg_ml": 10.0}
@@ -388,6 +389,23 @@ def test_can_ends_when_sync_stops_for_the_limit():
     reason, records, pump, *_ = run_can(world, settings=LoopSettings(rig_gone_after_s=3.0), max_cycles=None)
     assert reason.startswith("rig gone: no SYNC")
     assert len(pump.commands) == 5 and records[-1]["kind"] == "controller_end"
+
+
+def test_can_ends_at_once_when_the_bus_closes():
+    clock = FakeClock()
+
+    class Closing(FakeCanPump):
+        def wait_sync(self, timeout_s):
+            tick = super().wait_sync(timeout_s)
+            if tick == 4:
+                self.bus_closed = True       # the rig went after this SYNC
+            return None if self.bus_closed and tick != 4 else tick
+    world = World(ticks=100, samples=every_tick(100))
+    pump = Closing(world, clock)
+    loop = ControlLoop(FakeBis(world=world), pump, EchoAlgorithm(), Supervisor(), ControlLog(io.StringIO()),
+                       monotonic=clock.monotonic, sleep=clock.sleep)
+    assert loop.run() == "rig gone: CAN bus closed"
+    assert len(pump.commands) == 5 and clock.now < 1001.0     # no wait for a rig-gone limit
 
 
 def test_sigterm_ends_the_loop_cleanly():

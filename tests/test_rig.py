@@ -184,7 +184,7 @@ def lockstep_session(tmp_path: Path, ticks: int) -> Path:
     finally:
         pump.close()
         bis.close()
-    out = stop(process)
+    out, _ = process.communicate(timeout=20)     # the rig ends by itself after its last tick
     assert process.returncode == 0, out
     assert "0 windows timed out" in out
     return tmp_path / "record"
