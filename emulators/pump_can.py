@@ -574,10 +574,18 @@ class CanopenPumpFace:
 
     # ----- the object dictionary ------------------------------------------------------
     def _od_raw(self, index: int, subindex: int):
-        """A value as the node holds it (data store, else the EDS default)."""
+        """A value as the node holds it: live, else stored by SDO, else the EDS value or
+        default. What `node.get_data` gives, decoded, without encoding a default only to
+        decode it again (TPDO parameters are read so on every SYNC)."""
+        live = self._live(index, subindex)
+        if live is not None:
+            return live
         obj = self.od[index]
         var = obj if isinstance(obj, canopen.objectdictionary.ODVariable) else obj[subindex]
-        return var.decode_raw(self.node.get_data(index, subindex))
+        stored = self.node.data_store.get(index, {}).get(subindex)
+        if stored is not None:
+            return var.decode_raw(stored)
+        return var.value if var.value is not None else var.default
 
     def _live(self, index: int, subindex: int):
         """The raw value of an object that reflects the pump now; None for stored ones."""

@@ -560,3 +560,31 @@ def test_controller_never_imports_emulators():
             "print([m for m in sys.modules if m == 'emulators' or m.startswith('emulators.')])")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
+
+
+def test_the_faces_own_reads_of_its_dictionary_equal_what_sdo_serves(make_rig):
+    """_od_raw (TPDO parameters, heartbeat period: read every SYNC) takes a short cut
+    past canopen's get_data: for every object, default, SDO-written or live, it must
+    give what get_data gives, decoded."""
+    rig = make_rig()
+    face = rig.face
+
+    def compare():
+        checked = 0
+        for index in face.od:
+            obj = face.od[index]
+            variables = ([(0, obj)] if isinstance(obj, canopen.objectdictionary.ODVariable)
+                         else [(var.subindex, var) for var in obj.values()])
+            for subindex, var in variables:
+                try:
+                    expected = var.decode_raw(face.node.get_data(index, subindex))
+                except canopen.SdoAbortedError:
+                    continue
+                assert face._od_raw(index, subindex) == expected, (hex(index), subindex)
+                checked += 1
+        return checked
+    assert rig.call(compare) > 50
+    # SDO-written values (a TPDO's event timer, the producer heartbeat) take the store's
+    rig.call(lambda: face.node.set_data(pp.PRODUCER_HEARTBEAT_MS.index, 0, (500).to_bytes(2, "little")))
+    assert rig.call(lambda: face._od_raw(pp.PRODUCER_HEARTBEAT_MS.index, 0)) == 500
+    assert rig.call(compare) > 50
