@@ -87,7 +87,7 @@ def test_tick_log_needs_a_record_folder(tmp_path):
 
 TINY = bench.BenchPlan(patient_repeats=2, patient_steps=300, peer="skip", lockstep_repeats=1, lockstep_s=40.0,
                        inprocess_repeats=1, realtime=(("can", 10.0, 60.0),), realtime_repeats=1,
-                       memory_faces=("can",), memory_s=60.0, headline_speed=10.0)
+                       memory_faces=("can",), memory_s=60.0, headline_speed=10.0, floor=(0.05, 20, 1.0))
 
 
 @pytest.fixture(scope="module")
@@ -112,6 +112,13 @@ def test_bench_json_has_every_required_figure_as_a_number(tiny_run):
     assert details["lockstep"]["serial"]["runs"][0]["sim_s"] == 40.0
 
 
+def test_the_machines_floor_is_measured_beside_the_rig(tiny_run):
+    floor = tiny_run[0]["details"]["floor"]
+    assert floor["jitter_ms"]["count"] == 19                # 20 ticks: 19 periods
+    assert 0 <= floor["jitter_ms"]["p50"] <= floor["jitter_ms"]["max"]
+    assert floor["stalls_per_s"] >= 0 and floor["spin_s"] == 1.0
+
+
 def test_the_tick_log_and_the_figures_agree(tiny_run):
     figures, work = tiny_run
     ticks = bench.read_ticks(work / "realtime-can-x10-0" / "ticks.csv")
@@ -134,7 +141,7 @@ def test_bench_text_report_names_every_part(tiny_run):
     text = "\n".join(cmd_bench.report_lines(figures["details"]))
     for words in ("patient model, one patient", "peer: not available", "lockstep session, can pump",
                   "lockstep session, serial pump", "paper study", "in-process runner", "realtime, can pump, speed 10",
-                  "tick period jitter", "tick lateness", "control latency", "peak memory"):
+                  "tick period jitter", "tick lateness", "the machine's floor", "control latency", "peak memory"):
         assert words in text, words
 
 

@@ -471,6 +471,54 @@ def bench_realtime(face: str, speed: float, duration_s: float, repeats: int, wor
     return out
 
 
+# The machine's own floor for realtime figures, in a process of its own: what a loop that
+# does nothing but the rig's realtime wait (select until REALTIME_POLL_S before each
+# deadline, then poll) sees, and how often a process that never sleeps loses its CPU for
+# over 1 ms (a virtual machine's host taking the core away). No rig can do better.
+FLOOR_SCRIPT = r"""
+import json, selectors, socket, sys, time
+args = json.loads(sys.argv[1])
+period_s, ticks, poll_s = args["period_s"], args["ticks"], args["poll_s"]
+selector = selectors.DefaultSelector()
+idle, _ = socket.socketpair()
+selector.register(idle, selectors.EVENT_READ)
+start = time.monotonic()
+starts = []
+for k in range(1, ticks + 1):
+    deadline = start + k * period_s
+    while True:
+        left = deadline - time.monotonic()
+        if left <= 0:
+            break
+        selector.select(left - poll_s if left > poll_s else 0)
+    starts.append(time.monotonic())
+jitter = [abs(b - a - period_s) for a, b in zip(starts, starts[1:])]
+gaps, end = [], time.monotonic() + args["spin_s"]
+last = time.monotonic()
+while last < end:
+    now = time.monotonic()
+    if now - last > 0.001:
+        gaps.append(now - last)
+    last = now
+print(json.dumps({"jitter": jitter, "stalls": gaps}))
+"""
+
+
+def bench_floor(period_s: float, ticks: int, spin_s: float) -> dict:
+    """Period jitter of a bare loop with the rig's realtime wait, and the CPU stalls a
+    busy process sees (count per second over 1 ms, p50/p99/max), in one subprocess."""
+    from emulators.rig import REALTIME_POLL_S
+    args = {"period_s": period_s, "ticks": ticks, "poll_s": REALTIME_POLL_S, "spin_s": spin_s}
+    out = subprocess.run([sys.executable, "-c", FLOOR_SCRIPT, json.dumps(args)], capture_output=True, text=True,
+                         timeout=period_s * ticks + spin_s + 60)
+    if out.returncode != 0:
+        raise RuntimeError(f"the floor benchmark failed: {out.stderr.strip().splitlines()[-1:]}")
+    result = json.loads(out.stdout)
+    return {"period_s": period_s, "ticks": ticks, "jitter_ms": percentiles_ms(result["jitter"]),
+            "spin_s": spin_s, "stalls_per_s": len(result["stalls"]) / spin_s,
+            "stall_ms": percentiles_ms(result["stalls"])}
+
+
 # --- 5. memory --------------------------------------------------------------------------
 
 def bench_memory(face: str, duration_s: float, work_dir: Path) -> dict:
@@ -523,13 +571,14 @@ class BenchPlan:
     realtime_repeats: int = 2
     memory_faces: tuple = ("can", "serial")
     memory_s: float = 3600.0
+    floor: tuple = (0.1, 300, 20.0)     # the machine's floor: period s, ticks, busy-loop s
     headline_speed: float = 1.0         # the realtime run (CAN pump) of the realtime_* figures
 
 
 FULL = BenchPlan()
 QUICK = BenchPlan(patient_repeats=3, patient_steps=5000, peer="existing", peer_repeats=3, peer_steps=1000,
                   lockstep_repeats=1, inprocess_repeats=2, realtime=(("can", 1.0, 10.0), ("can", 10.0, 60.0)),
-                  realtime_repeats=1, memory_faces=("can",))
+                  realtime_repeats=1, memory_faces=("can",), floor=(0.1, 50, 5.0))
 
 
 def run_all(plan: BenchPlan = FULL, work_dir: Path | None = None, progress=None) -> dict:
@@ -550,6 +599,8 @@ def run_all(plan: BenchPlan = FULL, work_dir: Path | None = None, progress=None)
             say(f"lockstep sessions, {face} pump")
             details["lockstep"][face] = bench_lockstep(face, plan.lockstep_repeats, plan.lockstep_s, work_dir)
         details["study"] = {face: project_study(details["lockstep"][face]) for face in ("can", "serial")}
+        say("the machine's floor for realtime (a bare loop, a busy loop)")
+        details["floor"] = bench_floor(*plan.floor)
         say("in-process runner")
         details["inprocess"] = bench_inprocess(plan.inprocess_repeats, plan.lockstep_s)
         details["realtime"] = []

@@ -80,6 +80,15 @@ def report_lines(d: dict) -> list[str]:
     inproc = d["inprocess"]
     lines.append(f"in-process runner ({inproc['sim_s']:g} s): {_s(inproc['sim_s_per_s'], '.0f')} simulated s per wall s")
     lines.append("")
+    floor = d.get("floor")
+    if floor:
+        jitter, stall = floor["jitter_ms"], floor["stall_ms"]
+        lines.append(f"the machine's floor: a bare loop with the rig's realtime wait, {floor['ticks']} ticks of "
+                     f"{floor['period_s'] * 1e3:g} ms: period jitter p50 / p99 / max "
+                     f"{jitter['p50']:.2f} / {jitter['p99']:.2f} / {jitter['max']:.2f} ms")
+        lines.append(f"  a process that never sleeps lost its CPU over 1 ms {floor['stalls_per_s']:.1f} times a second"
+                     + (f" (p50 / p99 / max {stall['p50']:.1f} / {stall['p99']:.1f} / {stall['max']:.1f} ms)"
+                        if stall else "") + f" over {floor['spin_s']:g} s")
     for run in d["realtime"]:
         runs = len(run["runs"])
         lines.append(f"realtime, {run['face']} pump, speed {run['speed']:g} ({run['sim_s']:g} s simulated, "
