@@ -12,17 +12,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from protocol import asena as a
+from tests.test_fuzz_live import crc_ccitt_false   # the bit-by-bit reference of the spec
 
 SETTINGS = settings(max_examples=200, deadline=None)
 
 
-def bitwise_crc(data: bytes) -> int:
-    reg = 0xFFFF
-    for byte in data:
-        reg ^= byte << 8
-        for _ in range(8):
-            reg = ((reg << 1) ^ 0x1021) & 0xFFFF if reg & 0x8000 else (reg << 1) & 0xFFFF
-    return reg
 
 
 def decimal_format(value: float, places: int) -> str:
@@ -37,7 +31,7 @@ def decimal_parse(text: str, places: int) -> float:
 @SETTINGS
 @given(st.binary(max_size=300))
 def test_crc_is_the_bitwise_ccitt_false(data):
-    assert a.crc16(data) == bitwise_crc(data)
+    assert a.crc16(data) == crc_ccitt_false(data)
 
 
 # values near the rounding edges: k/1000 + half a unit of the 2nd and 3rd decimal

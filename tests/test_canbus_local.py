@@ -214,23 +214,10 @@ def test_the_rig_embeds_the_hub_in_its_own_loop(tmp_path):
 
 
 def test_two_lockstep_sessions_of_one_scenario_give_the_same_can_log(tmp_path):
-    from tools.scenario import parse_scenario
+    from tests.test_session import short_scenario
     from tools.session import run_session
     seconds = 90
-    scenario = parse_scenario(f"""
-name = "can-log-determinism"
-seed = 5
-phase = "induction"
-induction_s = {seconds}
-[patient]
-table = 9
-[noise]
-enabled = true
-[algorithm]
-name = "amcnfc"
-[pump]
-face = "can"
-""")
+    scenario = short_scenario("can", seconds=seconds)
     logs = []
     for name in ("a", "b"):
         result = run_session(scenario, tmp_path / name, plots=False)
