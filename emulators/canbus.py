@@ -540,12 +540,8 @@ class CanHub:
                      remote: bool = False, dlc: int | None = None) -> None:
         """Put a frame on the segment as if from a node with no connection: every raw client
         (and local port) gets it. Any thread; embedded, it goes out at the next flush()."""
-        extended = can_id > CAN_SFF_MASK if extended is None else extended
-        if not 0 <= can_id <= (CAN_EFF_MASK if extended else CAN_SFF_MASK):
-            raise ValueError(f"can_id: out of range for a {'29' if extended else '11'}-bit id: {can_id:#x}")
         data = bytes(data)
-        if len(data) > 8 or (dlc is not None and not 0 <= dlc <= 8):
-            raise ValueError("data/dlc: a classic CAN frame has 0..8 bytes")
+        extended = _check_frame(can_id, extended, data, dlc)
         self._injected.append(("rtr", can_id, extended, len(data) if dlc is None else dlc, None) if remote
                               else ("frame", can_id, extended, data, None))
         self._wake()
