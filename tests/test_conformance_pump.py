@@ -183,6 +183,14 @@ class Unprompted(pump_serial_face.AsenaPumpFace):
         self.port.write(a.encode_reply(a.AlarmReply()))
 
 
+class ChattyBeforeReplies(pump_serial_face.AsenaPumpFace):
+    """An extra ALARM frame before every reply: a host must still find each answer."""
+
+    def _answer(self, frame, t_s):
+        self.port.write(a.encode_reply(a.AlarmReply()))
+        return super()._answer(frame, t_s)
+
+
 class QueriesFeedWatchdog(pump_serial_face.AsenaPumpFace):
     def _answer(self, frame, t_s):
         if self.remote:
@@ -252,6 +260,8 @@ SERIAL_BREAKS = [
     ("ASENA-2.5", filtered_face(rx=lambda d: d.replace(b"\x1b", b"")), "(expected none)", None),
     ("ASENA-3.1", SlowReply, "FAILED: 20 requests", None),
     ("ASENA-3.2", Unprompted, "!ALARM^AL_NOALM", None),
+    # every request (ASENA-7.1's too) still gets its answer past the extra frames
+    ("ASENA-3.3", ChattyBeforeReplies, "ALARM", None),
     ("ASENA-3.5", QueriesFeedWatchdog, "FAILED: AL_COMTO within", None),
     ("ASENA-4.7", OneDecimalRate, "expected INF_RATE^12.00^ml/h", None),
     ("ASENA-4.13", IgnoresExtraFields, "expected ERROR^INF^BAD_ARGUMENT", None),

@@ -145,6 +145,16 @@ class Reply:
         return show(self.raw)
 
 
+def answers(reply: "Reply", name: str) -> bool:
+    """Does this frame answer command `name`? Replies carry the command's name; an error
+    reply names it (or '?' when the pump could not read it, or the name was too long)."""
+    fields = reply.fields
+    if fields[0] == name:
+        return True
+    return fields[0] == "ERROR" and len(fields) > 1 and (
+        fields[1] in (name, "?") or len(name) > a.MAX_ECHOED_NAME)
+
+
 class AsenaTester(ClauseContext):
     """The tester's end of the pump's serial line (see the module docstring)."""
 
@@ -239,8 +249,19 @@ class AsenaTester(ClauseContext):
             self.keep_alive_if_due()
         self._note_unexpected()
         data = payload if isinstance(payload, bytes) else a.encode_frame(payload)
+        name = None if isinstance(payload, bytes) else payload[0]
         t0 = self.send(data)
-        reply = self.read_frame(t0, timeout_s)
+        other = None
+        while True:
+            reply = self.read_frame(t0, timeout_s)
+            if reply is None or name is None or answers(reply, name):
+                break
+            # A frame that does not answer this command (a pump speaking unprompted, which
+            # is ASENA-3.2's business): kept as unexpected, and the answer awaited. If none
+            # comes, that frame is the evidence.
+            self.unexpected.append(reply.raw)
+            other = other or reply
+        reply = reply or other
         if reply is None:
             raise ClauseFailed(f"no reply to {show(data)} within {timeout_s:g} s")
         return reply
