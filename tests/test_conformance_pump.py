@@ -260,8 +260,6 @@ SERIAL_BREAKS = [
     ("ASENA-2.5", filtered_face(rx=lambda d: d.replace(b"\x1b", b"")), "(expected none)", None),
     ("ASENA-3.1", SlowReply, "FAILED: 20 requests", None),
     ("ASENA-3.2", Unprompted, "!ALARM^AL_NOALM", None),
-    # every request (ASENA-7.1's too) still gets its answer past the extra frames
-    ("ASENA-3.3", ChattyBeforeReplies, "ALARM", None),
     ("ASENA-3.5", QueriesFeedWatchdog, "FAILED: AL_COMTO within", None),
     ("ASENA-4.7", OneDecimalRate, "expected INF_RATE^12.00^ml/h", None),
     ("ASENA-4.13", IgnoresExtraFields, "expected ERROR^INF^BAD_ARGUMENT", None),
@@ -274,6 +272,18 @@ SERIAL_BREAKS = [
     ("ASENA-6.8", remap("ALARM_ACTIVE", lambda r: a.error_reply(r.command, a.ErrorCode.BAD_ARGUMENT)),
      "expected ERROR^INF_START^ALARM_ACTIVE", _pump_fault),
 ]
+
+
+def test_a_request_finds_its_answer_past_frames_that_do_not_answer_it(tmp_path, monkeypatch):
+    """The tester matches replies to commands (as a driver does): a pump that sends an extra
+    frame before every reply fails 'one reply per command' and nothing else."""
+    with rig_with(tmp_path, monkeypatch, "serial", ChattyBeforeReplies, None) as (endpoints, rig_thread):
+        report = run_suite(pump_serial.SUITE, Target(endpoints=endpoints), ["ASENA-3.3", "ASENA-7.1", "ASENA-1.1"])
+        results = {r.id: r for r in report.results}
+        assert results["ASENA-3.3"].status == "fail" and "ALARM" in results["ASENA-3.3"].evidence
+        assert results["ASENA-7.1"].status == "pass", results["ASENA-7.1"].evidence
+        assert results["ASENA-1.1"].status == "pass", results["ASENA-1.1"].evidence
+        assert rig_thread.is_alive()
 
 
 @pytest.mark.parametrize("clause_id, face_class, why, setup", SERIAL_BREAKS, ids=[b[0] for b in SERIAL_BREAKS])

@@ -373,8 +373,10 @@ CAN_BREAKS = [
 
 @pytest.mark.parametrize("clause_id, face_class, why", CAN_BREAKS, ids=[b[0] for b in CAN_BREAKS])
 def test_broken_can_face_fails_its_clause(tmp_path, monkeypatch, clause_id, face_class, why):
-    # CAN-10.3 checks the operational heartbeat too: a break of that heartbeat uses CAN-2.4
-    alive = "CAN-2.4" if clause_id in ("CAN-10.3", "CAN-6.4") else "CAN-10.3"
+    # CAN-10.3 checks the operational heartbeat and REMOTE_OK too: a break of the heartbeat, or
+    # of the consumer watchdog (armed before the host's first heartbeat, it can trip in 10.3's
+    # own NMT start), uses CAN-2.4
+    alive = "CAN-2.4" if clause_id in ("CAN-10.3", "CAN-6.4", "CAN-7.2") else "CAN-10.3"
     with rig_with(tmp_path, monkeypatch, "can", face_class) as (endpoints, rig_thread):
         report = run_suite(pump_can.SUITE, Target(endpoints=endpoints), [clause_id, alive])
         results = {r.id: r for r in report.results}
