@@ -284,7 +284,19 @@ class AsenaPumpClient:
         self._info()                        # connect() first
         errors = []
         early, self._status_due = self._status_due, None
-        status = self._transact(a.StatusQuery(), sent_deadline=early)
+        try:
+            status = self._transact(a.StatusQuery(), sent_deadline=early)
+        except PumpTimeout:
+            # The watchdog must be fed even when the status query got no answer in time: on
+            # a slow line (latency) the answer comes later, and the keep-alive's bytes, once
+            # written, still reach the pump. Without this a cycle that times out at INF
+            # never sends REMOTE_CTRL, and the pump drops remote control.
+            if self.keep_alive_due(t_s):
+                try:
+                    self.keep_alive(t_s)
+                except PumpTimeout:
+                    pass
+            raise
         if isinstance(status, a.StatusReply):
             self.last_status = status
         else:

@@ -230,3 +230,20 @@ def test_a_pyserial_url_port_runs_the_same_cycle(make_pump, tmp_path):
     assert run_cycles(pump, client, [1.0, 2.0]) == [True, False]
     assert "INF_RATE" in log.read_text()                          # the spy saw every byte
     client.close()
+
+
+def test_a_cycle_that_times_out_at_inf_still_feeds_the_watchdog(make_pump):
+    """On a slow line the status answer comes too late, but the pump must still get the
+    keep-alive when it is due: its bytes reach the pump after the delay."""
+    pump = make_pump(10.0)
+    client = AsenaPumpClient(pump.path, reply_timeout_s=0.2, retries=0)
+    client.connect()
+    run_cycles(pump, client, [0.0])                  # keep-alive sent at 0 s
+    pump.paused = True
+    time.sleep(0.05)                                 # the line "stops": nothing is answered
+    before = pump.commands().count("REMOTE_CTRL")
+    with pytest.raises(PumpTimeout, match="INF"):
+        client.cycle(20.0, t_s=3.0)                  # 3 s after the last: a keep-alive is due
+    pump.paused = False                              # the delayed bytes are read now
+    assert pump.commands().count("REMOTE_CTRL") == before + 1
+    client.close(release=False)
