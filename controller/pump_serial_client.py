@@ -20,9 +20,9 @@ the wire at a time all the same; any other command in between makes cycle()
 ask again.
 
 The keep-alive is due (protocol/spec/asena.md, "Keep-alive rule") when no
-REMOTE_CTRL^ENABLED has been answered for a quarter of the pump's watchdog
-(`keepalive_period_s` = COMMS_RESPONSE_MAX / 4, read at connect: 1 s on a real
-GH's 4000 ms, as infupy sends it; 2.5 s on the rig's 10000 ms), counted in the
+REMOTE_CTRL^ENABLED has been answered for 1 s of bus time, as infupy sends it,
+or for a quarter of the pump's watchdog if that is shorter (`keepalive_period_s`,
+COMMS_RESPONSE_MAX read at connect), counted in the
 bus time `t_s` the caller gives (the cycle's BIS sample time), so a lockstep
 run sends the same frames every time. Without `t_s` (or after connect(), or
 when bus time went back) it is sent. The caller must still come at least once
@@ -62,7 +62,8 @@ from protocol.asena import ErrorCode
 from protocol.links import ASENA_BAUD, LinkError, open_serial
 
 READ_SLICE_S = 0.02     # granularity of the reply wait (a read returns as soon as bytes arrive)
-KEEPALIVE_FRACTION = 0.25   # keep-alive at least every quarter of the pump's watchdog (bus time)
+KEEPALIVE_PERIOD_S = 1.0    # keep-alive every 1 s of bus time (as infupy) ...
+KEEPALIVE_FRACTION = 0.25   # ... or every quarter of the pump's watchdog, if that is shorter
 
 
 class PumpCommError(Exception):
@@ -248,8 +249,10 @@ class AsenaPumpClient:
     # -- the control cycle --------------------------------------------------------------------------
     @property
     def keepalive_period_s(self) -> float:
-        """Longest bus time between keep-alives: a quarter of the pump's watchdog."""
-        return self._info().response_max_ms / 1000.0 * KEEPALIVE_FRACTION
+        """Longest bus time between keep-alives: 1 s, or a quarter of the pump's watchdog.
+        (2.5 s in the rig saved a round trip in two cycles of three, but a lossy line then
+        starved the watchdog: the fault study's serial-loss sessions lost remote control.)"""
+        return min(KEEPALIVE_PERIOD_S, self._info().response_max_ms / 1000.0 * KEEPALIVE_FRACTION)
 
     def keep_alive_due(self, t_s: float | None) -> bool:
         """Is a REMOTE_CTRL^ENABLED due at bus time t_s (None: unknown, so yes)?"""

@@ -96,19 +96,22 @@ def run_cycles(pump: PumpThread, client: AsenaPumpClient, times, early: bool = F
     return kept
 
 
-@pytest.mark.parametrize("watchdog_s, period_s, every", [(10.0, 2.5, 3), (4.0, 1.0, 1), (20.0, 5.0, 5)])
-def test_the_keep_alive_goes_every_quarter_watchdog_of_bus_time(make_pump, watchdog_s, period_s, every):
+@pytest.mark.parametrize("watchdog_s, spacing_s, period_s, every",
+                         [(10.0, 0.5, 1.0, 2), (4.0, 1.0, 1.0, 1), (2.0, 0.25, 0.5, 2), (20.0, 0.25, 1.0, 4)])
+def test_the_keep_alive_goes_every_second_or_quarter_watchdog_of_bus_time(make_pump, watchdog_s, spacing_s,
+                                                                           period_s, every):
     pump = make_pump(watchdog_s)
     client = AsenaPumpClient(pump.path)
     info = client.connect()
     assert info.response_max_ms == watchdog_s * 1000 and client.keepalive_period_s == period_s
     before = len(pump.commands())
-    kept = run_cycles(pump, client, [float(t) for t in range(1, 61)])   # a cycle per 1 s BIS frame
-    # due at the first cycle after connect (its bus time is unknown), then each `every` s
-    assert kept == [(t - 1) % every == 0 for t in range(1, 61)]
+    times = [spacing_s * (i + 1) for i in range(40)]
+    kept = run_cycles(pump, client, times)
+    # due at the first cycle after connect (its bus time is unknown), then each period
+    assert kept == [i % every == 0 for i in range(40)]
     sent = pump.commands()[before:]
     assert sent.count("REMOTE_CTRL") == sum(kept)
-    assert sent.count("INF") == 60 and sent.count("INF_RATE") == 60        # status every cycle
+    assert sent.count("INF") == 40 and sent.count("INF_RATE") == 40        # status every cycle
     assert sent[-1] == "INF_RATE"                                           # the terminal command last
     assert pump.face.remote and Alarm.COMMS_LOST not in pump.pump.alarms   # the watchdog never fired
     client.close()
@@ -127,13 +130,13 @@ def test_it_is_sent_when_bus_time_is_unknown_went_back_or_remote_control_was_los
     pump = make_pump(10.0)
     client = AsenaPumpClient(pump.path)
     client.connect()
-    assert run_cycles(pump, client, [10.0, 11.0]) == [True, False]
+    assert run_cycles(pump, client, [10.0, 10.5]) == [True, False]
     assert client.cycle(20.0).kept_alive                              # no bus time: always
-    assert run_cycles(pump, client, [12.0, 13.0]) == [True, False]
+    assert run_cycles(pump, client, [12.0, 12.5]) == [True, False]
     assert run_cycles(pump, client, [3.0]) == [True]                  # a device clock restarted
 
     client.transact(a.RemoteCtrl(False))                              # the pump leaves remote control
-    lost = client.cycle(20.0, t_s=4.0)                                # not due: refused
+    lost = client.cycle(20.0, t_s=3.5)                                # not due: refused
     assert not lost.ok and not lost.kept_alive and lost.error.code == ErrorCode.NOT_REMOTE
     retaken = client.cycle(20.0, t_s=5.0)                             # due again at once
     assert retaken.ok and retaken.kept_alive and pump.face.remote
@@ -164,13 +167,13 @@ def test_an_early_status_query_is_the_cycles_one_and_only_inf(make_pump):
     client = AsenaPumpClient(pump.path)
     client.connect()
     before = len(pump.commands())
-    assert run_cycles(pump, client, [1.0, 2.0, 3.0, 4.0], early=True) == [True, False, False, True]
+    assert run_cycles(pump, client, [1.0, 1.5, 2.0], early=True) == [True, False, True]
     sent = pump.commands()[before:]
-    assert sent == ["INF", "REMOTE_CTRL", "INF_START", "INF_RATE", "INF", "INF_RATE", "INF", "INF_RATE",
+    assert sent == ["INF", "REMOTE_CTRL", "INF_START", "INF_RATE", "INF", "INF_RATE",
                     "INF", "REMOTE_CTRL", "INF_RATE"]
     assert client.last_status.running and client.last_status.rate_ml_h == 120.0
     assert client.begin_cycle() and not client.begin_cycle()        # one outstanding, not two
-    assert client.cycle(20.0, t_s=5.0).ok
+    assert client.cycle(20.0, t_s=2.5).ok
     assert pump.commands()[-2:] == ["INF", "INF_RATE"] and client.stale_replies == 0
     client.close()
 
@@ -227,7 +230,7 @@ def test_a_pyserial_url_port_runs_the_same_cycle(make_pump, tmp_path):
     client = AsenaPumpClient(f"spy://{pump.path}?file={log}")   # pyserial's API, not the fd
     client.connect()
     assert client.begin_cycle()
-    assert run_cycles(pump, client, [1.0, 2.0]) == [True, False]
+    assert run_cycles(pump, client, [1.0, 1.5]) == [True, False]
     assert "INF_RATE" in log.read_text()                          # the spy saw every byte
     client.close()
 
