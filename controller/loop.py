@@ -603,7 +603,6 @@ class ControlLoop:
         now = self._mono()
         if samples:
             self._last_sample_s = now
-            self.pump.begin_cycle()          # INF answered while the supervisor decides
             proposed, t_s = self._feed(samples, None)
             self._bus_anchor = (t_s, now)
             decision = self.supervisor.decide(t_s, proposed, self.pump.observation(t_s)[0])

@@ -279,14 +279,22 @@ class AsenaPumpClient:
         return True
 
     def cycle(self, rate_mg_min: float, t_s: float | None = None) -> CycleResult:
-        """Status (INF, unless begin_cycle() sent it), keep-alive if due at bus
-        time t_s, INF_START if needed, then INF_RATE or INF_STOP (last)."""
+        """Keep-alive if due at bus time t_s, status (INF), INF_START if needed, then
+        INF_RATE or INF_STOP (last). After begin_cycle() (INF already sent) the
+        keep-alive follows the INF's reply instead: one command at a time."""
         if not (isinstance(rate_mg_min, (int, float)) and rate_mg_min >= 0
                 and rate_mg_min < float("inf")):
             raise ValueError(f"rate_mg_min must be a finite number >= 0, got {rate_mg_min!r}")
         self._info()                        # connect() first
         errors = []
         early, self._status_due = self._status_due, None
+        kept_alive = self.keep_alive_due(t_s)
+        if kept_alive and early is None:
+            # First on the wire: the pump is fed on receipt, even when a later exchange of
+            # the cycle fails (on a lossy line INF's long reply rarely comes back whole).
+            keep = self.keep_alive(t_s)
+            if not isinstance(keep, a.RemoteCtrlReply):
+                errors.append(keep)
         try:
             status = self._transact(a.StatusQuery(), sent_deadline=early)
         except PumpTimeout:
@@ -294,7 +302,7 @@ class AsenaPumpClient:
             # a slow line (latency) the answer comes later, and the keep-alive's bytes, once
             # written, still reach the pump. Without this a cycle that times out at INF
             # never sends REMOTE_CTRL, and the pump drops remote control.
-            if self.keep_alive_due(t_s):
+            if kept_alive and early is not None:
                 try:
                     self.keep_alive(t_s)
                 except PumpTimeout:
@@ -305,8 +313,7 @@ class AsenaPumpClient:
         else:
             errors.append(status)
             status = None
-        kept_alive = self.keep_alive_due(t_s)
-        if kept_alive:
+        if kept_alive and early is not None:     # after the early INF: one command at a time
             keep = self.keep_alive(t_s)
             if not isinstance(keep, a.RemoteCtrlReply):
                 errors.append(keep)

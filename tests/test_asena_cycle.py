@@ -235,9 +235,9 @@ def test_a_pyserial_url_port_runs_the_same_cycle(make_pump, tmp_path):
     client.close()
 
 
-def test_a_cycle_that_times_out_at_inf_still_feeds_the_watchdog(make_pump):
-    """On a slow line the status answer comes too late, but the pump must still get the
-    keep-alive when it is due: its bytes reach the pump after the delay."""
+def test_a_cycle_on_a_line_that_answers_nothing_still_feeds_the_watchdog(make_pump):
+    """On a lossy or slow line the answers come too late, but the pump must still get the
+    keep-alive when it is due: it goes first, and its bytes reach the pump after the delay."""
     pump = make_pump(10.0)
     client = AsenaPumpClient(pump.path, reply_timeout_s=0.2, retries=0)
     client.connect()
@@ -245,8 +245,24 @@ def test_a_cycle_that_times_out_at_inf_still_feeds_the_watchdog(make_pump):
     pump.paused = True
     time.sleep(0.05)                                 # the line "stops": nothing is answered
     before = pump.commands().count("REMOTE_CTRL")
-    with pytest.raises(PumpTimeout, match="INF"):
+    with pytest.raises(PumpTimeout, match="REMOTE_CTRL"):
         client.cycle(20.0, t_s=3.0)                  # 3 s after the last: a keep-alive is due
     pump.paused = False                              # the delayed bytes are read now
+    assert pump.commands().count("REMOTE_CTRL") == before + 1
+    client.close(release=False)
+
+
+def test_after_an_early_inf_that_times_out_the_keep_alive_still_goes(make_pump):
+    pump = make_pump(10.0)
+    client = AsenaPumpClient(pump.path, reply_timeout_s=0.2, retries=0)
+    client.connect()
+    run_cycles(pump, client, [0.0])
+    pump.paused = True
+    time.sleep(0.05)
+    before = pump.commands().count("REMOTE_CTRL")
+    assert client.begin_cycle()
+    with pytest.raises(PumpTimeout, match="INF"):
+        client.cycle(20.0, t_s=3.0)
+    pump.paused = False
     assert pump.commands().count("REMOTE_CTRL") == before + 1
     client.close(release=False)
