@@ -134,8 +134,6 @@ class AsenaPumpClient(Protocol):
 
     def connect(self): ...
 
-    def begin_cycle(self) -> bool: ...        # the cycle's INF goes out early (False: not sent)
-
     def cycle(self, rate_mg_min: float, t_s: float | None = None): ...  # CycleResult; PumpTimeout / PumpPortLost
 
     def keep_alive(self, t_s: float | None = None): ...   # REMOTE_CTRL when due by bus time t_s
@@ -428,12 +426,6 @@ class _AsenaPump:
 
     def needs_reinitialise(self) -> bool:
         return self.port_lost or self.needs_reconnect
-
-    def begin_cycle(self) -> None:
-        """The cycle's status query goes out now: the pump answers it while the
-        supervisor decides; cycle() reads the reply."""
-        if not self.needs_reinitialise():
-            self.client.begin_cycle()
 
     def reinitialise(self):
         if self.port_lost:

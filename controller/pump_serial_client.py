@@ -8,16 +8,12 @@ one command at a time, each waiting for its reply.
     pump.cycle(0.0)                    # INF_STOP (the wire refuses 0 ml/h)
     pump.close()
 
-One control cycle (`cycle(rate_mg_min, t_s)`) is: the status `INF`, the
-keep-alive `REMOTE_CTRL^ENABLED^<key>` when it is due, `INF_START` if the rate
+One control cycle (`cycle(rate_mg_min, t_s)`) is: the keep-alive
+`REMOTE_CTRL^ENABLED^<key>` when it is due (first, so a lossy line still feeds
+the pump's watchdog), the status `INF`, `INF_START` if the rate
 is > 0 and the pump is not infusing, and last the terminal command
 `INF_RATE^x.xx^ml/h` (rate > 0) or `INF_STOP` (rate == 0). The terminal command
 is always the last frame of the cycle: the rig closes its lockstep window on it.
-`begin_cycle()` sends the INF ahead, as soon as the caller knows a cycle is
-coming (a BIS sample arrived), and returns at once: the pump answers while the
-caller works out the rate, and `cycle()` reads that reply. One command is on
-the wire at a time all the same; any other command in between makes cycle()
-ask again.
 
 The keep-alive is due (protocol/spec/asena.md, "Keep-alive rule") when no
 REMOTE_CTRL^ENABLED has been answered for 1 s of bus time, as infupy sends it,
@@ -155,7 +151,6 @@ class AsenaPumpClient:
         self.keepalive_t_s: float | None = None   # bus time of the last keep-alive answered
         self._ser = None
         self._port = None               # controller.serial_port: FdPort or PyserialPort over self._ser
-        self._status_due: float | None = None   # begin_cycle() sent INF: its reply is due by then
         self._decoder = a.AsenaDecoder()
 
     # -- port ---------------------------------------------------------------------------------
@@ -179,7 +174,6 @@ class AsenaPumpClient:
             except (serial.SerialException, OSError):
                 pass
             self._ser = self._port = None
-        self._status_due = None
 
     def close(self, release: bool = True) -> None:
         """Hand remote control back (REMOTE_CTRL^DISABLED, best effort), close the port."""
@@ -261,62 +255,27 @@ class AsenaPumpClient:
             return True
         return t_s - last >= self.keepalive_period_s
 
-    def begin_cycle(self) -> bool:
-        """Send the next cycle's status query (INF) now, without waiting: the pump
-        answers while the caller works out the rate, and cycle() reads the reply.
-        Still one command at a time on the wire. False if nothing was sent (not
-        connected, already sent, or the port failed: cycle() then meets the failure)."""
-        if self._port is None or self.info is None or self._status_due is not None:
-            return False
-        deadline = time.monotonic() + self.reply_timeout_s
-        try:
-            self._discard_stale()
-            if not self._port.write(a.encode_command(a.StatusQuery()), deadline):
-                return False
-        except (serial.SerialException, OSError):
-            return False
-        self._status_due = deadline
-        return True
-
     def cycle(self, rate_mg_min: float, t_s: float | None = None) -> CycleResult:
         """Keep-alive if due at bus time t_s, status (INF), INF_START if needed, then
-        INF_RATE or INF_STOP (last). After begin_cycle() (INF already sent) the
-        keep-alive follows the INF's reply instead: one command at a time."""
+        INF_RATE or INF_STOP (last)."""
         if not (isinstance(rate_mg_min, (int, float)) and rate_mg_min >= 0
                 and rate_mg_min < float("inf")):
             raise ValueError(f"rate_mg_min must be a finite number >= 0, got {rate_mg_min!r}")
         self._info()                        # connect() first
         errors = []
-        early, self._status_due = self._status_due, None
         kept_alive = self.keep_alive_due(t_s)
-        if kept_alive and early is None:
+        if kept_alive:
             # First on the wire: the pump is fed on receipt, even when a later exchange of
             # the cycle fails (on a lossy line INF's long reply rarely comes back whole).
             keep = self.keep_alive(t_s)
             if not isinstance(keep, a.RemoteCtrlReply):
                 errors.append(keep)
-        try:
-            status = self._transact(a.StatusQuery(), sent_deadline=early)
-        except PumpTimeout:
-            # The watchdog must be fed even when the status query got no answer in time: on
-            # a slow line (latency) the answer comes later, and the keep-alive's bytes, once
-            # written, still reach the pump. Without this a cycle that times out at INF
-            # never sends REMOTE_CTRL, and the pump drops remote control.
-            if kept_alive and early is not None:
-                try:
-                    self.keep_alive(t_s)
-                except PumpTimeout:
-                    pass
-            raise
+        status = self._transact(a.StatusQuery())
         if isinstance(status, a.StatusReply):
             self.last_status = status
         else:
             errors.append(status)
             status = None
-        if kept_alive and early is not None:     # after the early INF: one command at a time
-            keep = self.keep_alive(t_s)
-            if not isinstance(keep, a.RemoteCtrlReply):
-                errors.append(keep)
         rate_ml_h = self.mg_min_to_ml_h(rate_mg_min)
         # What the wire would carry (2 dp, half-up); below the minimum it is a stop.
         wire_ml_h = a.parse_decimal(a.format_decimal(rate_ml_h, a.RATE_DECIMALS), a.RATE_DECIMALS)
@@ -391,22 +350,15 @@ class AsenaPumpClient:
         """Send one command, return its reply (typed, ErrorReply or UnparsedReply)."""
         return self._transact(command)
 
-    def _transact(self, command, sent_deadline: float | None = None):
-        """sent_deadline: the first attempt went out already (begin_cycle), its reply
-        is due by then."""
+    def _transact(self, command):
         if self._port is None:
             raise PumpPortLost(self.port, "not open (connect() or reopen())")
-        if sent_deadline is None:
-            self._status_due = None         # another command first: an early INF's reply is stale
         frame = a.encode_command(command)
-        for attempt in range(self.retries + 1):
+        for _attempt in range(self.retries + 1):
             try:
-                if attempt == 0 and sent_deadline is not None:
-                    deadline, sent = sent_deadline, True
-                else:
-                    deadline = time.monotonic() + self.reply_timeout_s
-                    self._discard_stale()
-                    sent = self._port.write(frame, deadline)
+                deadline = time.monotonic() + self.reply_timeout_s
+                self._discard_stale()
+                sent = self._port.write(frame, deadline)
                 reply = self._await_reply(command.NAME, deadline) if sent else None
             except (serial.SerialException, OSError) as error:
                 self._lost(error)

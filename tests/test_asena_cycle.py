@@ -1,10 +1,9 @@
 """The Asena client's control cycle, made cheap without changing what the pump
 sees (protocol/spec/asena.md, "Keep-alive rule"):
-- REMOTE_CTRL^ENABLED goes out when a quarter of the pump's watchdog
-  (COMMS_RESPONSE_MAX) of bus time has passed since the last one answered,
-  and the pump never loses remote control for it;
-- begin_cycle() sends the cycle's INF ahead (one command on the wire at a
-  time still), and cycle() reads its reply instead of asking again.
+- REMOTE_CTRL^ENABLED goes out first in a cycle when 1 s of bus time (or a
+  quarter of the pump's watchdog, COMMS_RESPONSE_MAX, if shorter) has passed
+  since the last one answered, and the pump never loses remote control for it;
+- the frames of a cycle come in the order the spec gives.
 Run against the emulated pump's face on a real pseudo-terminal, serviced by a
 thread (the rig's role); the frames the face read are taken from the port's
 receive capture.
@@ -84,12 +83,10 @@ def make_pump(tmp_path):
         pump.stop()
 
 
-def run_cycles(pump: PumpThread, client: AsenaPumpClient, times, early: bool = False) -> list[bool]:
+def run_cycles(pump: PumpThread, client: AsenaPumpClient, times) -> list[bool]:
     kept = []
     for t_s in times:
         pump.advance_to(t_s)
-        if early:
-            assert client.begin_cycle()
         result = client.cycle(20.0, t_s=t_s)
         assert result.ok, result
         kept.append(result.kept_alive)
@@ -162,74 +159,11 @@ def test_the_loop_gives_the_driver_the_cycles_bus_time():
     assert client.calls == [("cycle", 20.0, 42.0), ("keep_alive", 44.5)]
 
 
-def test_an_early_status_query_is_the_cycles_one_and_only_inf(make_pump):
-    pump = make_pump(10.0)
-    client = AsenaPumpClient(pump.path)
-    client.connect()
-    before = len(pump.commands())
-    assert run_cycles(pump, client, [1.0, 1.5, 2.0], early=True) == [True, False, True]
-    sent = pump.commands()[before:]
-    assert sent == ["INF", "REMOTE_CTRL", "INF_START", "INF_RATE", "INF", "INF_RATE",
-                    "INF", "REMOTE_CTRL", "INF_RATE"]
-    assert client.last_status.running and client.last_status.rate_ml_h == 120.0
-    assert client.begin_cycle() and not client.begin_cycle()        # one outstanding, not two
-    assert client.cycle(20.0, t_s=2.5).ok
-    assert pump.commands()[-2:] == ["INF", "INF_RATE"] and client.stale_replies == 0
-    client.close()
-
-
-def test_another_command_after_an_early_status_query_leaves_the_cycle_whole(make_pump):
-    pump = make_pump(10.0)
-    client = AsenaPumpClient(pump.path)
-    client.connect()
-    assert client.begin_cycle()
-    assert client.volume_infused_ml() == 0.0        # the INF reply came first: skipped as stale
-    result = client.cycle(20.0, t_s=1.0)            # asks INF again rather than wait for it
-    assert result.ok and result.status is not None and client.stale_replies == 1
-    client.close()
-
-
-def test_a_silent_pump_times_out_an_early_status_query_from_when_it_was_sent(make_pump):
-    pump = make_pump(10.0)
-    client = AsenaPumpClient(pump.path, reply_timeout_s=0.3)
-    client.connect()
-    pump.paused = True
-    time.sleep(0.05)                                # the thread has left its select: stopped
-    sent_at = time.monotonic()
-    assert client.begin_cycle()
-    time.sleep(0.2)                                 # the caller deciding
-    with pytest.raises(PumpTimeout, match="INF"):
-        client.cycle(20.0, t_s=1.0)
-    assert 0.3 <= time.monotonic() - sent_at < 0.8
-    client.close(release=False)
-
-
-def test_the_loop_sends_the_status_query_early_only_to_a_driver_that_is_up():
-    class Early:
-        def __init__(self):
-            self.begun = 0
-
-        def cycle(self, rate_mg_min, t_s=None):
-            raise AssertionError("not called here")
-
-        def begin_cycle(self):
-            self.begun += 1
-            return True
-
-    client = Early()
-    pump = _AsenaPump(client, 0.2)
-    pump.begin_cycle()
-    pump.needs_reconnect = True                     # to be re-initialised first: nothing early
-    pump.begin_cycle()
-    assert client.begun == 1
-
-
 def test_a_pyserial_url_port_runs_the_same_cycle(make_pump, tmp_path):
     pump = make_pump(10.0)
     log = tmp_path / "spy.txt"
     client = AsenaPumpClient(f"spy://{pump.path}?file={log}")   # pyserial's API, not the fd
     client.connect()
-    assert client.begin_cycle()
     assert run_cycles(pump, client, [1.0, 1.5]) == [True, False]
     assert "INF_RATE" in log.read_text()                          # the spy saw every byte
     client.close()
@@ -252,17 +186,13 @@ def test_a_cycle_on_a_line_that_answers_nothing_still_feeds_the_watchdog(make_pu
     client.close(release=False)
 
 
-def test_after_an_early_inf_that_times_out_the_keep_alive_still_goes(make_pump):
+def test_a_cycle_puts_its_frames_in_the_specs_order(make_pump):
     pump = make_pump(10.0)
-    client = AsenaPumpClient(pump.path, reply_timeout_s=0.2, retries=0)
+    client = AsenaPumpClient(pump.path)
     client.connect()
-    run_cycles(pump, client, [0.0])
-    pump.paused = True
-    time.sleep(0.05)
-    before = pump.commands().count("REMOTE_CTRL")
-    assert client.begin_cycle()
-    with pytest.raises(PumpTimeout, match="INF"):
-        client.cycle(20.0, t_s=3.0)
-    pump.paused = False
-    assert pump.commands().count("REMOTE_CTRL") == before + 1
-    client.close(release=False)
+    before = len(pump.commands())
+    assert run_cycles(pump, client, [1.0, 1.5, 2.0]) == [True, False, True]
+    assert pump.commands()[before:] == ["REMOTE_CTRL", "INF", "INF_START", "INF_RATE", "INF", "INF_RATE",
+                                        "REMOTE_CTRL", "INF", "INF_RATE"]
+    assert client.last_status.running and client.stale_replies == 0
+    client.close()

@@ -462,9 +462,6 @@ class FakeAsena:
             self.clock.sleep(0.5)
             raise PumpTimeout(name, 0.5, 1)
 
-    def begin_cycle(self):
-        return False                 # the INF goes with the cycle
-
     def cycle(self, rate_mg_min, t_s=None):
         self._check("REMOTE_CTRL")
         self.cycles.append(rate_mg_min)
