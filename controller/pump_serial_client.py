@@ -14,6 +14,12 @@ the pump's watchdog), the status `INF`, `INF_START` if the rate
 is > 0 and the pump is not infusing, and last the terminal command
 `INF_RATE^x.xx^ml/h` (rate > 0) or `INF_STOP` (rate == 0). The terminal command
 is always the last frame of the cycle: the rig closes its lockstep window on it.
+`begin_cycle(t_s)` sends the cycle's first command (the keep-alive when due,
+else INF) ahead, as soon as the caller knows a cycle is coming (a BIS sample
+arrived), and returns at once: the pump answers while the caller works out the
+rate, and `cycle()` reads that reply. The wire carries the same frames in the
+same order either way, one command at a time; any other command in between
+makes cycle() send its own.
 
 The keep-alive is due (protocol/spec/asena.md, "Keep-alive rule") when no
 REMOTE_CTRL^ENABLED has been answered for 1 s of bus time, as infupy sends it,
@@ -152,6 +158,7 @@ class AsenaPumpClient:
         self._ser = None
         self._port = None               # controller.serial_port: FdPort or PyserialPort over self._ser
         self._decoder = a.AsenaDecoder()
+        self._early = None              # (command, reply deadline): begin_cycle() sent it
 
     # -- port ---------------------------------------------------------------------------------
     @property
@@ -174,6 +181,7 @@ class AsenaPumpClient:
             except (serial.SerialException, OSError):
                 pass
             self._ser = self._port = None
+        self._early = None
 
     def close(self, release: bool = True) -> None:
         """Hand remote control back (REMOTE_CTRL^DISABLED, best effort), close the port."""
@@ -255,9 +263,27 @@ class AsenaPumpClient:
             return True
         return t_s - last >= self.keepalive_period_s
 
+    def begin_cycle(self, t_s: float | None = None) -> bool:
+        """Send the first command of the cycle at bus time t_s now (the keep-alive if
+        due, else INF) without waiting: cycle(rate, t_s) reads its reply. False if
+        nothing was sent (not connected, one already on its way, or the port failed:
+        cycle() then meets the failure)."""
+        if self._port is None or self.info is None or self._early is not None:
+            return False
+        command = a.RemoteCtrl(True, self.info.key) if self.keep_alive_due(t_s) else a.StatusQuery()
+        deadline = time.monotonic() + self.reply_timeout_s
+        try:
+            self._discard_stale()
+            if not self._port.write(a.encode_command(command), deadline):
+                return False
+        except (serial.SerialException, OSError):
+            return False
+        self._early = (command, deadline)
+        return True
+
     def cycle(self, rate_mg_min: float, t_s: float | None = None) -> CycleResult:
         """Keep-alive if due at bus time t_s, status (INF), INF_START if needed, then
-        INF_RATE or INF_STOP (last)."""
+        INF_RATE or INF_STOP (last). The first may have gone out in begin_cycle()."""
         if not (isinstance(rate_mg_min, (int, float)) and rate_mg_min >= 0
                 and rate_mg_min < float("inf")):
             raise ValueError(f"rate_mg_min must be a finite number >= 0, got {rate_mg_min!r}")
@@ -354,11 +380,15 @@ class AsenaPumpClient:
         if self._port is None:
             raise PumpPortLost(self.port, "not open (connect() or reopen())")
         frame = a.encode_command(command)
-        for _attempt in range(self.retries + 1):
+        early, self._early = self._early, None     # another command first: its reply is stale
+        for attempt in range(self.retries + 1):
             try:
-                deadline = time.monotonic() + self.reply_timeout_s
-                self._discard_stale()
-                sent = self._port.write(frame, deadline)
+                if attempt == 0 and early is not None and early[0] == command:
+                    deadline, sent = early[1], True  # begin_cycle() sent it
+                else:
+                    deadline = time.monotonic() + self.reply_timeout_s
+                    self._discard_stale()
+                    sent = self._port.write(frame, deadline)
                 reply = self._await_reply(command.NAME, deadline) if sent else None
             except (serial.SerialException, OSError) as error:
                 self._lost(error)

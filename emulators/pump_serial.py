@@ -169,8 +169,11 @@ class AsenaPumpFace:
 
     def _check_host_loss(self) -> None:
         # The model counts the watchdog in simulation time and raises COMMS_LOST
-        # at the exact instant; the face then leaves remote control.
-        if self.remote and Alarm.COMMS_LOST in self.pump.active_alarms:
+        # at the exact instant; the face then leaves remote control. The model
+        # latches every cause at its tick, so the cheap latched set goes first
+        # (this runs for every frame; active_alarms works out every cause).
+        pump = self.pump
+        if self.remote and Alarm.COMMS_LOST in pump.alarms and Alarm.COMMS_LOST in pump.active_alarms:
             self.remote = self.remote_cfg = False
             self.pump.disarm_watchdog()
             self.log_id += 1

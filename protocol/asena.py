@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import binascii
 import enum
+import functools
 import re
 from dataclasses import dataclass
 from decimal import ROUND_HALF_UP, Decimal, InvalidOperation
@@ -50,7 +51,6 @@ RATE_MAX_BY_SYRINGE_ML = {5: 150.0, 10: 300.0, 20: 600.0, 30: 800.0, 50: 1200.0}
 PROTOCOL_VERSION = "Asena Rev 2.1.5"   # what a real GH answered to COMMS_PROTOCOL
 MASKED_KEY = "****"                     # a real GH echoes the key masked
 MAX_ECHOED_NAME = 32                    # longer unknown command names are answered as "?"
-_HEX_UPPER = frozenset(b"0123456789ABCDEF")
 
 
 # --- CRC and the remote-control key --------------------------------------------
@@ -147,6 +147,9 @@ class AsenaError:
 
 
 _DELIMITERS = re.compile(rb"[!\r\x1b]")
+_START_BYTE, _END_BYTE = START[0], END[0]
+_CRC_SEP_BYTES = CRC_SEP.encode()
+_CRC_DIGITS = re.compile(rb"[0-9A-F]{4}")
 
 
 class AsenaDecoder:
@@ -181,6 +184,14 @@ class AsenaDecoder:
         out: list[AsenaFrame | AsenaError] = []
         data = bytes(data)
         i, n = 0, len(data)
+        if (not self._in_frame and n >= 2 and data[0] == _START_BYTE and data[-1] == _END_BYTE
+                and n - 2 <= self._max_text and data.count(START) == 1 and data.count(END) == 1
+                and ESC not in data):
+            # One whole frame and nothing else, as a read almost always returns it: what
+            # the loop below would do, without its steps (a frame per command, both ends).
+            self._buf[:] = data[1:-1]
+            self._finish(out)
+            return out
         while i < n:
             if not self._in_frame:
                 j = data.find(START, i)
@@ -230,18 +241,17 @@ class AsenaDecoder:
 
     def _finish(self, out: list) -> None:
         body = bytes(self._buf)
-        raw = START + body + END
-        text, sep, crc = body.rpartition(CRC_SEP.encode())
+        text, sep, crc = body.rpartition(_CRC_SEP_BYTES)
         # upper case only: 'a' vs 'A' is one bit, and must not pass as the same digit
-        if not sep or len(crc) != 4 or not set(crc) <= _HEX_UPPER:
-            return self._refuse(out, FrameFault.MALFORMED, raw)
+        if not sep or _CRC_DIGITS.fullmatch(crc) is None:
+            return self._refuse(out, FrameFault.MALFORMED, START + body + END)
         if crc16(text) != int(crc, 16):
-            return self._refuse(out, FrameFault.BAD_CRC, raw)
+            return self._refuse(out, FrameFault.BAD_CRC, START + body + END)
         if _FRAME_TEXT.fullmatch(text) is None:
-            return self._refuse(out, FrameFault.MALFORMED, raw)
+            return self._refuse(out, FrameFault.MALFORMED, START + body + END)
         fields = tuple(text.decode("ascii").split(FIELD_SEP))
         if not fields[0]:
-            return self._refuse(out, FrameFault.MALFORMED, raw)
+            return self._refuse(out, FrameFault.MALFORMED, START + body + END)
         self.stats.messages += 1
         self._reset()
         out.append(AsenaFrame(fields))
@@ -719,7 +729,12 @@ def encode(message: AsenaCommand | AsenaReply) -> bytes:
 def encode_command(command: AsenaCommand) -> bytes:
     if not isinstance(command, AsenaCommand):
         raise TypeError(f"{command!r} is not an Asena command")
-    return encode(command)
+    return _encoded_command(command)
+
+
+# Commands are frozen (hashable) and a host repeats a few of them every cycle (the
+# keep-alive, INF): their frames are built once.
+_encoded_command = functools.lru_cache(maxsize=64)(encode)
 
 
 def encode_reply(reply: AsenaReply) -> bytes:

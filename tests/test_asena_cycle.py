@@ -196,3 +196,33 @@ def test_a_cycle_puts_its_frames_in_the_specs_order(make_pump):
                                         "REMOTE_CTRL", "INF", "INF_RATE"]
     assert client.last_status.running and client.stale_replies == 0
     client.close()
+
+
+def test_a_cycle_begun_early_puts_the_same_frames_in_the_same_order(make_pump):
+    pump = make_pump(10.0)
+    client = AsenaPumpClient(pump.path)
+    client.connect()
+    before = len(pump.commands())
+    for t_s in (1.0, 1.5, 2.0):
+        pump.advance_to(t_s)
+        assert client.begin_cycle(t_s)
+        assert not client.begin_cycle(t_s)          # one command on the wire at a time
+        assert client.cycle(20.0, t_s=t_s).ok
+    assert pump.commands()[before:] == ["REMOTE_CTRL", "INF", "INF_START", "INF_RATE", "INF", "INF_RATE",
+                                        "REMOTE_CTRL", "INF", "INF_RATE"]
+    assert client.stale_replies == 0
+    client.close()
+
+
+def test_a_command_between_begin_cycle_and_cycle_makes_the_early_reply_stale(make_pump):
+    pump = make_pump(10.0)
+    client = AsenaPumpClient(pump.path)
+    client.connect()
+    before = len(pump.commands())
+    assert client.begin_cycle(1.0)                   # the keep-alive (due after connect)
+    assert client.status().serial                    # another command first
+    result = client.cycle(20.0, t_s=1.0)             # sends its own keep-alive
+    assert result.ok and result.kept_alive
+    assert pump.commands()[before:] == ["REMOTE_CTRL", "INF", "REMOTE_CTRL", "INF", "INF_START", "INF_RATE"]
+    assert client.stale_replies == 1
+    client.close()

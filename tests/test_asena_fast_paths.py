@@ -1,8 +1,9 @@
 """The Asena codec's fast paths give what the plain definitions give:
 the CRC (binascii) against a bit-by-bit CRC-16/CCITT-FALSE, the number
 formatting and parsing (text rounding) against decimal.Decimal half-up
-rounding, and the frame encoder's single check of the joined fields against
-a check of each field."""
+rounding, the frame encoder's single check of the joined fields against
+a check of each field, and the decoder's whole-frame path against the same
+bytes fed one at a time (the general path)."""
 from __future__ import annotations
 
 from decimal import ROUND_HALF_UP, Decimal
@@ -90,3 +91,34 @@ def test_encode_frame_accepts_exactly_the_fields_a_frame_can_carry(fields):
 def test_encode_frame_refuses_fields_that_are_not_printable_text(fields):
     with pytest.raises(ValueError, match="only printable ASCII"):
         a.encode_frame(fields)
+
+
+def _decoded(decoder: a.AsenaDecoder, items) -> tuple:
+    return (tuple(items), decoder.stats.messages, decoder.stats.rejected, decoder.stats.skipped_bytes,
+            decoder.aborted, decoder.buffered)
+
+
+frame_like = st.one_of(
+    st.lists(st.text(st.characters(min_codepoint=0x20, max_codepoint=0x7E, blacklist_characters="!^|"),
+                     max_size=12), min_size=1, max_size=6).filter(lambda f: f[0])
+    .map(a.encode_frame),                                         # good frames
+    st.lists(st.text(st.characters(min_codepoint=0x20, max_codepoint=0x7E, blacklist_characters="!^|"),
+                     max_size=12), min_size=1, max_size=6).filter(lambda f: f[0])
+    .map(lambda f: bytearray(a.encode_frame(f))).flatmap(         # a byte changed: bad CRC, two frames...
+        lambda b: st.tuples(st.integers(0, len(b) - 1), st.sampled_from(b"!\r\x1baZ|^0")).map(
+            lambda iv: bytes(b[:iv[0]] + bytes([iv[1]]) + b[iv[0] + 1:]))),
+    st.binary(max_size=40).map(lambda b: b"!" + b + b"\r"),      # anything between the delimiters
+    st.just(b"!" + b"A" * (a.MAX_FRAME_BYTES - 2) + b"\r"),      # the longest and one too long
+    st.just(b"!" + b"A" * (a.MAX_FRAME_BYTES - 1) + b"\r"),
+)
+
+
+@SETTINGS
+@given(frame_like, st.binary(max_size=3))
+def test_a_whole_frame_read_at_once_decodes_as_byte_by_byte(data, before):
+    for prefix in (b"", before):     # a decoder fresh or in the middle of something
+        whole, single = a.AsenaDecoder(report_errors=True), a.AsenaDecoder(report_errors=True)
+        whole.feed(prefix), single.feed(prefix)
+        at_once = whole.feed(data)
+        one_by_one = [item for i in range(len(data)) for item in single.feed(data[i:i + 1])]
+        assert _decoded(whole, at_once) == _decoded(single, one_by_one)
