@@ -338,10 +338,10 @@ class BisMonitorModel:
         if eeg:
             b = sample.bis_true
             sr_now = suppression_ratio_pct(b)
-            second = _Second(None if blanked else sample.bis_measured, sr_now, sef95_hz(b),
-                             total_power_db(b, sr_now), emg_low_db(b, sample.disturbance_bis))
+            second = (None if blanked else sample.bis_measured, sr_now, sef95_hz(b),
+                      total_power_db(b, sr_now), emg_low_db(b, sample.disturbance_bis))
             if self._realistic:
-                bis, sr, sef, power, emg = self._process(second)
+                bis, sr, sef, power, emg = self._process(_Second(*second))
                 if sr is None:   # restarted, no EEG through the delay yet: no signal quality
                     sqi = 0.0
                 if sef is not None:
@@ -350,9 +350,8 @@ class BisMonitorModel:
                     power = _clip(power + wander_power, 0.0, 100.0)
                 if emg is not None:
                     emg = _clip(emg + wander_emg, 0.0, 100.0)
-            else:
-                bis, sr, sef, power, emg = (second.bis, second.sr_pct, second.sef_hz,
-                                            second.total_power_db, second.emg_db)
+            else:       # what the engine computed this second, as it is
+                bis, sr, sef, power, emg = second
             if blanked:
                 bis = None
         elif self._realistic:

@@ -85,6 +85,7 @@ SERIAL_NUMBER = 1234567
 FILTERS_ON = 1                    # binary filter setting: filters on (ASCII `Filters On`)
 ASCII_CH12_IMPEDANCE_KOHM = 0     # the combined channel shows 0 in every capture
 EVENT_COUNTS = (1, 10, 100, 1000, 10000)   # bad input is reported at these counts only
+_DSC = bb.DscInfo(dsc_id=DSC_ID, pic_id=PIC_ID)
 
 _ACKED = {MessageId.SEND_PROCESSED_VARS, MessageId.STOP_PROCESSED_VARS, MessageId.STOP_RAW_EEG,
           MessageId.IMPEDANCE_ON, MessageId.IMPEDANCE_OFF, MessageId.ERRORS_ON,
@@ -185,9 +186,7 @@ class BisMonitorFace:
             self.counters_.samples_lost += 1
             return False
         if self.mode == "binary":
-            message = bb.packet(self._processed_vars(reading), frame_seq=self._next_frame_seq(),
-                                msg_seq=slot % SEQ_MODULO)
-            data = bb.encode(message)
+            data = self._processed_vars_frame(reading, msg_seq=slot % SEQ_MODULO)
         else:
             data = ba.encode(self._data_line(t_s, reading))
         sent = self._write(data)
@@ -288,21 +287,19 @@ class BisMonitorFace:
             self.counters_.settings[key] = value
 
     # -- readings on the wire ------------------------------------------------------------
-    def _processed_vars(self, r) -> bb.ProcessedVars:
+    def _processed_vars_frame(self, r, msg_seq: int) -> bytes:
+        """The PROCESSED_VARS frame of reading r: the one index the model computes in all three
+        channels, each with its own artifact mask."""
         bis = _value(r.bis)
-        blocks = tuple(
-            bb.TrendBlock.from_values(
-                sr_pct=_value(r.sr_pct), sef_hz=_value(r.sef_hz), bis=bis, bis_alt=bis,
-                bis_alt2=bis, totpow_db=_value(r.total_power_db), emglow_db=_value(r.emg_db),
-                sqi_pct=_value(r.sqi_pct), bis_bits=r.bisbits, artifact_mask=mask)
-            for mask in r.artifact_masks)
-        impedance = tuple(bb.ImpedanceBlock(_impedance_raw(kohm), test)
-                          for kohm, test in zip(r.impedance_kohm, r.impedance_flags))
-        return bb.ProcessedVars(
-            dsc=bb.DscInfo(dsc_id=DSC_ID, pic_id=PIC_ID), impedance=impedance,
-            filter_setting=FILTERS_ON, smoothing_setting=getattr(self.model, "smoothing_s", 15),
-            spectral_artifact_mask=r.artifact_mask, bispectral_artifact_mask=r.artifact_mask,
-            channels=blocks)
+        trend = bb.TrendBlock.fields_from_values(
+            sr_pct=_value(r.sr_pct), sef_hz=_value(r.sef_hz), bis=bis, bis_alt=bis, bis_alt2=bis,
+            totpow_db=_value(r.total_power_db), emglow_db=_value(r.emg_db), sqi_pct=_value(r.sqi_pct),
+            bis_bits=r.bisbits)
+        channels = [trend[:-1] + (mask,) for mask in r.artifact_masks]   # the mask is the last field
+        impedance = [(_impedance_raw(kohm), test) for kohm, test in zip(r.impedance_kohm, r.impedance_flags)]
+        settings = (FILTERS_ON, getattr(self.model, "smoothing_s", 15), r.artifact_mask, r.artifact_mask)
+        return bb.encode_processed_vars(self._next_frame_seq(), msg_seq, dsc=_DSC, impedance=impedance,
+                                        settings=settings, channels=channels)
 
     def _data_line(self, t_s: float, r) -> ba.DataLine:
         no_eeg = not r.sqi_pct   # SQI 0: nothing computed; the monitor writes 0.0 there

@@ -46,8 +46,9 @@ socket in between, and it receives what the others send, never its own
 frames (emulators/canbus_local.py wraps it as a python-can bus). Lines to raw clients are padded in front with blanks to 64
 bytes, so python-can's 1024-byte reads end between frames (see
 LINE_UNIT_BYTES). An optional candump ``.log`` tap (the format of
-``candump -L`` and python-can's ``can.LogReader``) is written and flushed as
-frames pass.
+``candump -L`` and python-can's ``can.LogReader``) is written and flushed by
+each ``flush()`` (an embedding loop may leave a pass's lines to the next one's:
+``flush(log=False)``), and at ``stop()``.
 
 Imports nothing of the project (and not python-can): only the standard library.
 """
@@ -232,6 +233,33 @@ def log_error_line(channel: bytes, error_class: int, data: bytes, stamp: bytes) 
     return b"(%s) %s %08X#%s\n" % (stamp, channel, can_id, binascii.hexlify(data).upper())
 
 
+def _lines(items: list[tuple], stamp: bytes) -> list[bytes]:
+    """The raw-mode lines (padded) of frames as tuples (kind, id_or_class, extended, data_or_dlc)."""
+    lines = []
+    for kind, can_id, extended, value in items:
+        if kind == "frame":
+            line = frame_line(can_id, extended, value, stamp)
+        elif kind == "rtr":
+            line = rtr_line(can_id, extended, value, stamp)
+        else:
+            line = error_line(can_id, stamp)
+        lines.append(line.rjust(LINE_UNIT_BYTES))
+    return lines
+
+
+def _log_lines(channel: bytes, items: list[tuple], stamp: bytes) -> list[bytes]:
+    """The candump log lines of the same frames."""
+    lines = []
+    for kind, can_id, extended, value in items:
+        if kind == "frame":
+            lines.append(log_line(channel, can_id, extended, value, stamp))
+        elif kind == "rtr":
+            lines.append(log_rtr_line(channel, can_id, extended, value, stamp))
+        else:
+            lines.append(log_error_line(channel, can_id, value, stamp))
+    return lines
+
+
 # --- statistics ---
 
 @dataclass(frozen=True)
@@ -298,6 +326,7 @@ class LocalPort:
         self.closed = False
         self.frames_in = self.frames_out = self.frames_dropped = 0
         self._ready = threading.Event()
+        self._held: list[tuple] | None = None   # between hold() and release()
 
     def send_frame(self, can_id: int, data: bytes = b"", extended: bool | None = None) -> None:
         """A data frame (0..8 bytes); ValueError for an id or length no classic CAN frame has."""
@@ -308,6 +337,19 @@ class LocalPort:
         """A remote frame asking for ``dlc`` bytes (0..8)."""
         extended = _check_frame(can_id, extended, b"", dlc)
         self._hub._local_send(self, ("rtr", can_id, extended, dlc))
+
+    def hold(self) -> None:
+        """Embedded: keep what this port sends until ``release()``, which stamps and forwards it
+        as one run, as the hub forwards the frames of one TCP read (the rig's frames of a tick are
+        formatted in one pass, not one call each). What is sent and in which order is unchanged.
+        Threaded, sends are handed over in runs anyway."""
+        if self._held is None:
+            self._held = []
+
+    def release(self) -> None:
+        held, self._held = self._held, None
+        if held:
+            self._hub._forward_items(held, self)
 
     def wait(self, timeout_s: float | None) -> bool:
         """Threaded hub: wait until rx has something (True) or timeout_s passes. Embedded: no wait."""
@@ -394,7 +436,7 @@ class CanHub:
         self._dirty: set[_Client] = set()       # clients with lines to send
         self._locals: list[LocalPort] = []      # in-process nodes (local_port())
         self._injected: deque[tuple] = deque()  # frames from inject_*() and threaded local ports
-        self._log_lines: list[bytes] = []
+        self._log_runs: list[tuple[list, bytes]] = []   # (frames, stamp) to log at the next flush
         self._log = None
         self._done = [0, 0, 0, 0]               # frames in/out/dropped, malformed of closed clients
         self._injected_count = 0
@@ -523,8 +565,10 @@ class CanHub:
         if self._thread is not None:    # the hub's thread stamps and forwards it
             self._injected.append(item + (port,))
             self._wake()
-            return
-        self._forward_items([item], port)
+        elif port._held is not None:
+            port._held.append(item)
+        else:
+            self._forward_items([item], port)
 
     def _local_close(self, port: LocalPort) -> None:
         port.closed = True
@@ -594,9 +638,10 @@ class CanHub:
                     what.malformed += 1
                     self._close(what)
 
-    def flush(self) -> None:
+    def flush(self, log: bool = True) -> None:
         """Send each client what is queued for it (one send per client, held clients excepted)
-        and write the log."""
+        and write the log; with log=False the log lines wait for the next flush (an embedding
+        loop writes them once a pass, after its own frames went out)."""
         if self._injected:
             try:
                 self._drain_injected()
@@ -604,7 +649,7 @@ class CanHub:
                 self._injected.clear()
         if self._dirty:
             self._flush_dirty()
-        if self._log_lines:
+        if log and self._log_runs:
             self._write_log()
 
     def _hold_timeout(self) -> float | None:
@@ -658,26 +703,14 @@ class CanHub:
             self._forward_items(items, sender)
 
     def _forward_items(self, items: list[tuple], sender: LocalPort | None) -> None:
-        """Frames as tuples (kind, id_or_class, extended, data_or_dlc): stamp, forward, log."""
-        t_s = self._clock()
-        stamp = stamp_text(t_s)
-        channel = self._channel_b
-        lines, logs = [], []
-        for kind, can_id, extended, value in items:
-            if kind == "frame":
-                lines.append(frame_line(can_id, extended, value, stamp).rjust(LINE_UNIT_BYTES))
-                logs.append(log_line(channel, can_id, extended, value, stamp))
-            elif kind == "rtr":
-                lines.append(rtr_line(can_id, extended, value, stamp).rjust(LINE_UNIT_BYTES))
-                logs.append(log_rtr_line(channel, can_id, extended, value, stamp))
-            else:
-                lines.append(error_line(can_id, stamp).rjust(LINE_UNIT_BYTES))
-                logs.append(log_error_line(channel, can_id, value, stamp))
+        """Frames as tuples (kind, id_or_class, extended, data_or_dlc) from a local port or
+        injected (sender None): stamp, forward, log."""
+        stamp = stamp_text(self._clock())
         if sender is None:
-            self._injected_count += len(lines)
+            self._injected_count += len(items)
         else:
-            sender.frames_in += len(lines)
-        self._forward(lines, logs, sender, items, t_s, stamp)
+            sender.frames_in += len(items)
+        self._forward(items, sender, stamp)
 
     def _read(self, client: _Client) -> None:
         try:
@@ -699,12 +732,8 @@ class CanHub:
                 pass
         bodies, client.rbuf, garbage = split_commands(client.rbuf + data if client.rbuf else data)
         client.malformed += garbage
-        lines: list[bytes] = []
-        logs: list[bytes] = []
-        items: list[tuple] | None = [] if self._locals else None   # for the local ports
+        items: list[tuple] = []
         stamp = None
-        t_s = 0.0
-        log = self._log is not None
         channel = self._channel_b
         for body in bodies:
             tokens = body.split()
@@ -715,28 +744,16 @@ class CanHub:
                     client.malformed += 1   # socketcand: a syntax error, no answer
                     continue
                 if stamp is None:
-                    t_s = self._clock()
-                    stamp = stamp_text(t_s)
-                can_id, extended, payload = frame
-                lines.append(frame_line(can_id, extended, payload, stamp).rjust(LINE_UNIT_BYTES))
-                if log:
-                    logs.append(log_line(channel, can_id, extended, payload, stamp))
-                if items is not None:
-                    items.append(("frame", can_id, extended, payload))
+                    stamp = stamp_text(self._clock())
+                items.append(("frame", *frame))
             elif command == b"sendrtr" and client.mode != NOBUS:
                 frame = parse_sendrtr(tokens)
                 if frame is None:
                     client.malformed += 1
                     continue
                 if stamp is None:
-                    t_s = self._clock()
-                    stamp = stamp_text(t_s)
-                can_id, extended, dlc = frame
-                lines.append(rtr_line(can_id, extended, dlc, stamp).rjust(LINE_UNIT_BYTES))
-                if log:
-                    logs.append(log_rtr_line(channel, can_id, extended, dlc, stamp))
-                if items is not None:
-                    items.append(("rtr", can_id, extended, dlc))
+                    stamp = stamp_text(self._clock())
+                items.append(("rtr", *frame))
             elif command == b"echo" and len(tokens) == 1:
                 self._reply(client, b"< echo >".rjust(LINE_UNIT_BYTES) if client.mode == RAW else b"< echo >")
             elif command == b"open" and client.mode == NOBUS and len(tokens) == 2:
@@ -764,9 +781,9 @@ class CanHub:
             else:
                 client.malformed += 1
                 self._reply(client, _UNKNOWN)
-        if lines:
-            client.frames_in += len(lines)
-            self._forward(lines, logs, client, items, t_s, stamp)
+        if items:
+            client.frames_in += len(items)
+            self._forward(items, client, stamp)
 
     def _reply(self, client: _Client, line: bytes) -> None:
         # A client that floods commands without reading loses answers, not memory.
@@ -775,16 +792,21 @@ class CanHub:
             if not client.want_write:
                 self._dirty.add(client)
 
-    def _forward(self, lines: list[bytes], logs: list[bytes], sender, items: list[tuple] | None = None,
-                 t_s: float = 0.0, stamp: bytes = b"") -> None:
+    def _forward(self, items: list[tuple], sender, stamp: bytes) -> None:
+        """Frames as tuples (kind, id_or_class, extended, data_or_dlc), stamped `stamp`: to the
+        local ports, to every raw client but the sender, and into the log."""
+        if self._locals:
+            # the time a socketcand client would read from the line's text
+            self._deliver_local(items, float(stamp), sender)
+        receivers = [client for client in self._receivers if client is not sender]
+        if self._log is not None:
+            self._log_runs.append((items, stamp))   # its text is made when written (flush)
+        if not receivers:
+            return      # the controller's frames usually reach the rig's local port alone
+        lines = _lines(items, stamp)
         n = len(lines)
         limit = self._limit
-        if self._locals and items:
-            # the time a socketcand client would read from the line's text
-            self._deliver_local(items, float(stamp) if stamp else t_s, sender)
-        for client in self._receivers:
-            if client is sender:
-                continue
+        for client in receivers:
             room = limit - len(client.out)
             if room >= n:
                 client.out.extend(lines)
@@ -797,8 +819,6 @@ class CanHub:
                 client.frames_dropped += n - room
             if not client.want_write:  # else writability wakes us: no flush attempt per round
                 self._dirty.add(client)
-        if logs and self._log is not None:
-            self._log_lines.extend(logs)
 
     def _deliver_local(self, items: list[tuple], t_s: float, sender) -> None:
         limit = self._limit
@@ -864,13 +884,15 @@ class CanHub:
             self._sel.modify(sock, events, client)
 
     def _write_log(self) -> None:
-        if self._log_lines:
+        if self._log_runs:
+            channel = self._channel_b
             try:
-                self._log.write(b"".join(self._log_lines))
+                self._log.write(b"".join(line for items, stamp in self._log_runs
+                                         for line in _log_lines(channel, items, stamp)))
                 self._log.flush()
             except (OSError, ValueError):
                 pass  # a full disk must not stop the bus
-            self._log_lines.clear()
+            self._log_runs.clear()
 
     def _close(self, client: _Client) -> None:
         if client.closed:

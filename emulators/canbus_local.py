@@ -48,6 +48,23 @@ class LocalCanBus(can.BusABC):
         except (ValueError, OSError) as error:
             raise can.CanOperationError(f"cannot send {msg}: {error}") from error
 
+    def send_frame(self, can_id: int, data: bytes) -> None:
+        """An 11-bit data frame: what send(can.Message(arbitration_id=can_id, data=data)) does,
+        without the Message (see frame_sender)."""
+        if self._is_shutdown:
+            raise can.CanOperationError("the local CAN bus is shut down")
+        try:
+            self._port.send_frame(can_id, data, False)
+        except (ValueError, OSError) as error:
+            raise can.CanOperationError(f"cannot send frame 0x{can_id:X}: {error}") from error
+
+    def hold_frames(self) -> None:
+        """What is sent until release_frames() is forwarded then, in one run (LocalPort.hold)."""
+        self._port.hold()
+
+    def release_frames(self) -> None:
+        self._port.release()
+
     def recv(self, timeout: float | None = None) -> can.Message | None:
         rx = self._port.rx
         while True:
@@ -65,6 +82,17 @@ class LocalCanBus(can.BusABC):
         if not self._is_shutdown:
             self._port.close()
         super().shutdown()
+
+
+def frame_sender(bus: can.BusABC):
+    """A function (can_id, data) sending an 11-bit data frame on `bus`: its own send_frame if it
+    has one (LocalCanBus, the fault layer's FaultyBus), else send() of a can.Message. On the
+    embedded hub building the Message cost more than forwarding the frame (the CAN pump face
+    sends four or five frames a tick)."""
+    raw = getattr(bus, "send_frame", None)
+    if raw is not None:
+        return raw
+    return lambda can_id, data: bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
 
 
 def _message(item: tuple) -> can.Message:

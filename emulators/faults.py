@@ -91,6 +91,9 @@ import time
 from collections import deque
 from dataclasses import dataclass, field, replace
 
+import can
+
+from emulators.canbus_local import frame_sender
 from emulators.pump_model import Alarm
 from protocol.asena import RATE_MAX_BY_SYRINGE_ML
 
@@ -325,6 +328,8 @@ class _Link:
 
     def _due(self, direction: str) -> list:
         queue = self._queues[direction]
+        if not queue:
+            return []                     # the usual case (every port, every tick)
         now = self._clock()
         out = []
         while queue and queue[0][0] <= now + _EPS_S:
@@ -395,6 +400,8 @@ class FaultyPort(_Link):
         if not data:
             return 0
         self._count("tx_bytes", len(data))
+        if not self.effects and not self._queues["tx"]:
+            return len(data) if self.port.write(data) > 0 else 0   # no fault: what the rest does
         self.flush()
         out = self._through(data, "tx")
         if not out:
@@ -452,6 +459,7 @@ class FaultyBus(_Link):
     def __init__(self, bus, clock=lambda: 0.0, name: str = "can"):
         super().__init__(name, clock)
         self.bus = bus
+        self._send_frame = frame_sender(bus)
 
     def __getattr__(self, name):          # fileno, channel_info, the socketcand socket, ...
         return getattr(self.bus, name)
@@ -478,6 +486,16 @@ class FaultyBus(_Link):
             return
         if not self._hold("tx", msg, 1):
             self.bus.send(msg, timeout)
+
+    def send_frame(self, can_id: int, data: bytes) -> None:
+        """send(can.Message(arbitration_id=can_id, data=data)) of an 11-bit data frame. While no
+        fault acts and nothing is held (the usual case) it goes straight on with no Message
+        built, as send would pass it; else it takes send's path (a held frame is a Message)."""
+        if self.effects or self._queues["tx"]:
+            self.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
+            return
+        self._count("tx_frames")
+        self._send_frame(can_id, data)
 
     def flush(self) -> None:
         for msg in self._due("tx"):

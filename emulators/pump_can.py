@@ -35,6 +35,7 @@ import can
 import canopen
 from canopen.sdo import SdoAbortedError
 
+from emulators.canbus_local import frame_sender
 from emulators.faces import NullLink
 from emulators.pump_model import PumpRefusal, RefusalCode, SyringePump
 from protocol import pump_profile as pp
@@ -50,6 +51,12 @@ _HOST_LOSS = {pp.HOST_LOSS_STOP: "stop", pp.HOST_LOSS_KEEP_RATE: "keep"}
 _CONFIG_INDICES = range(0x2000, 0x2008)
 _TRANSMISSION_TYPES = {(pp.RPDO1_COMM, 2)} | {(comm, 2) for comm in pp.TPDO_COMM}
 _COB_ID_OBJECTS = {(pp.RPDO1_COMM, 1)} | {(comm, 1) for comm in pp.TPDO_COMM}
+# Plain ints of the profile's flags: status_word runs every tick, and IntFlag operations
+# cost a Python call each.
+_STATUS_INFUSING, _STATUS_STOPPED = int(pp.Status.INFUSING), int(pp.Status.STOPPED)
+_STATUS_ALARM_ACTIVE, _STATUS_REMOTE_OK = int(pp.Status.ALARM_ACTIVE), int(pp.Status.REMOTE_OK)
+_STATUS_COMMAND_REFUSED = int(pp.Status.COMMAND_REFUSED)
+_ALARM_STATUS_BITS = tuple((int(alarm), int(bit)) for alarm, bit in pp.ALARM_STATUS_BITS.items())
 
 
 def bus_fds(bus: can.BusABC) -> list[int]:
@@ -117,11 +124,14 @@ class _PumpNode(canopen.LocalNode):
 
 
 class _Layout:
-    """A static PDO mapping read from the object dictionary (the EDS)."""
+    """A static PDO mapping read from the object dictionary (the EDS), packed and unpacked
+    with one struct.Struct: what canopen's per-variable encode_raw/decode_raw give, in one
+    call (the TPDOs are encoded on every SYNC, the RPDO decoded every cycle)."""
 
     def __init__(self, od, mapping_index: int):
         record = od[mapping_index]
         self.variables = []
+        formats = []
         for sub in range(1, record[0].default + 1):
             entry = record[sub].default
             index, subindex, bits = entry >> 16, (entry >> 8) & 0xFF, entry & 0xFF
@@ -130,22 +140,37 @@ class _Layout:
             if len(var) != bits:
                 raise ValueError(f"EDS mapping 0x{mapping_index:04X}:{sub} maps {bits} bits of a "
                                  f"{len(var)}-bit object")
+            packer = var.STRUCT_TYPES.get(var.data_type)
+            if type(packer) is not struct.Struct:
+                raise ValueError(f"EDS mapping 0x{mapping_index:04X}:{sub} maps 0x{index:04X}, "
+                                 f"whose type has no struct format")
             self.variables.append(var)
-        self.size_bytes = sum(len(v) for v in self.variables) // 8
+            formats.append(packer.format.lstrip("<"))
+        self.struct = struct.Struct("<" + "".join(formats))
+        self.size_bytes = self.struct.size
+        self.keys = tuple((v.index, v.subindex) for v in self.variables)
 
-    def encode(self, value_of) -> bytes:
-        return b"".join(v.encode_raw(value_of(v.index, v.subindex)) for v in self.variables)
+    def encode(self, values) -> bytes:
+        """The raw values, in mapping order."""
+        try:
+            return self.struct.pack(*values)
+        except struct.error:
+            raise ValueError("Value does not fit in specified type") from None   # as encode_raw
 
     def decode(self, data: bytes) -> dict | None:
         """{(index, sub): raw} from the first size_bytes; None if the frame is too short."""
         if len(data) < self.size_bytes:
             return None
-        values, offset = {}, 0
-        for v in self.variables:
-            n = len(v) // 8
-            values[(v.index, v.subindex)] = v.decode_raw(bytes(data[offset:offset + n]))
-            offset += n
-        return values
+        return dict(zip(self.keys, self.struct.unpack_from(data)))
+
+
+@dataclasses.dataclass(frozen=True)
+class _CommParameters:
+    """What on_sync and the heartbeat consumer read of the object dictionary every tick."""
+
+    tpdos: tuple          # (cob_id, every_n_syncs, layout, value getters) of each enabled TPDO
+    heartbeat_ms: int     # 0x1017, the producer heartbeat time
+    consumer_entry: int   # 0x1016:1, the watched node << 16 | time_ms
 
 
 def _bits(flags: int):
@@ -167,6 +192,7 @@ class CanopenPumpFace:
                 or not 0 <= serial_number <= 0xFFFFFFFF:
             raise ValueError(f"serial_number: must be an integer 0..0xFFFFFFFF, got {serial_number!r}")
         self.bus = bus
+        self._send_frame = frame_sender(bus)   # canopen's send_message would build a can.Message
         self.pump = pump
         self.node_id = node_id
         self.link = link if link is not None else NullLink()
@@ -176,6 +202,8 @@ class CanopenPumpFace:
         self.node = _PumpNode(node_id, self.od)
         self.network.add_node(self.node)
         self.node.add_read_callback(self._on_read)
+        # first, so that every SDO write drops what is kept of the OD, whatever _on_write does
+        self.node.add_write_callback(self._drop_comm_parameters)
         self.node.add_write_callback(self._on_write)
         self.network.subscribe(pp.NMT_COB_ID, self._on_nmt)
         self.network.subscribe(pp.SYNC_COB_ID, self._on_sync_frame)
@@ -195,6 +223,7 @@ class CanopenPumpFace:
         self._subscribed: dict[str, int] = {}
         self._history: list[int] = []
         self._live_values = self._live_table()
+        self._comm: _CommParameters | None = None    # see _comm_parameters
         self._boot(t_s)
 
     # ----- the rig's calls -------------------------------------------------------------
@@ -227,15 +256,14 @@ class CanopenPumpFace:
         self._sync_count += 1
         if self.state != pp.NMT_STOPPED:
             self._send_alarm_changes()
+        comm = self._comm or self._comm_parameters()
         if self.state == pp.NMT_OPERATIONAL:
-            for number, layout in enumerate(self._tpdo_layouts):
-                comm = pp.TPDO_COMM[number]
-                cob_id, every = self._od_raw(comm, 1), self._od_raw(comm, 2)
-                if cob_id & 0x80000000 or not 1 <= every <= 240 or self._sync_count % every:
+            for cob_id, every, layout, getters in comm.tpdos:
+                if self._sync_count % every:
                     continue
-                self._send(cob_id & 0x7FF, layout.encode(self._live))
+                self._send(cob_id, layout.encode([value() for value in getters]))
                 self.stats["tpdo_tx"] += 1
-        period_ms = self._od_raw(pp.PRODUCER_HEARTBEAT_MS.index, 0)
+        period_ms = comm.heartbeat_ms
         if period_ms and (self._next_heartbeat_s is None or t_s >= self._next_heartbeat_s - _EPS_S):
             self._send(pp.HEARTBEAT_COB_BASE + self.node_id, bytes([self.state]))
             self.stats["heartbeats_tx"] += 1
@@ -318,6 +346,7 @@ class CanopenPumpFace:
         self._sync_count = 0
         self._next_heartbeat_s = None     # first heartbeat at the next SYNC
         self._monitoring = False          # consumer heartbeat: starts with the first one received
+        self._comm = None                 # the object dictionary was reset: read it again
         self._resubscribe()
         self.stats["boots"] += 1
         if self.pump.powered:
@@ -442,8 +471,7 @@ class CanopenPumpFace:
         self.stats["heartbeats_rx"] += 1
         if self.state == pp.NMT_STOPPED:
             return
-        entry = self._od_raw(pp.CONSUMER_HEARTBEAT_1.index, 1)
-        time_ms = entry & 0xFFFF
+        time_ms = (self._comm or self._comm_parameters()).consumer_entry & 0xFFFF
         if not time_ms:
             return
         if not self._monitoring:
@@ -468,6 +496,9 @@ class CanopenPumpFace:
 
     # ----- the command word and the setpoint -------------------------------------------
     def _apply_command_word(self, word: int) -> None:
+        if not word & ~self._prev_word:      # no bit rose (the usual cycle): no edge, no IntFlag
+            self._prev_word = word & 0xFFFF
+            return
         edges = pp.rising_edges(self._prev_word, word)
         self._prev_word = word & 0xFFFF
         if pp.Command.STOP in edges:
@@ -530,7 +561,7 @@ class CanopenPumpFace:
     # ----- outputs --------------------------------------------------------------------
     def _send(self, can_id: int, data: bytes) -> None:
         try:
-            self.network.send_message(can_id, data)
+            self._send_frame(can_id, data)
         except (can.CanError, OSError) as error:
             self.stats["bus_errors"] += 1
             if self.stats["bus_errors"] in (1, 100):
@@ -559,24 +590,40 @@ class CanopenPumpFace:
 
     def status_word(self) -> int:
         pump, flags = self.pump, self.alarm_flags
-        word = pp.Status.INFUSING if pump.running else pp.Status.STOPPED
+        word = _STATUS_INFUSING if pump.running else _STATUS_STOPPED
         if flags:
-            word |= pp.Status.ALARM_ACTIVE
-        host_lost = self._monitoring and pp.Alarm.COMMS_LOST.name in {a.name for a in pump.active_alarms}
-        if self.state == pp.NMT_OPERATIONAL and not host_lost:
-            word |= pp.Status.REMOTE_OK
-        for alarm, status_bit in pp.ALARM_STATUS_BITS.items():
+            word |= _STATUS_ALARM_ACTIVE
+        if self.state == pp.NMT_OPERATIONAL and not (self._monitoring and pump.host_lost):
+            word |= _STATUS_REMOTE_OK
+        for alarm, status_bit in _ALARM_STATUS_BITS:
             if flags & alarm:
                 word |= status_bit
         if self._command_refused:
-            word |= pp.Status.COMMAND_REFUSED
-        return int(word)
+            word |= _STATUS_COMMAND_REFUSED
+        return word
 
     # ----- the object dictionary ------------------------------------------------------
+    def _comm_parameters(self) -> _CommParameters:
+        """Read (and keep) what the face reads of the object dictionary every tick. Only an
+        SDO write or a reset changes these objects, and both drop what is kept."""
+        tpdos = []
+        for comm, layout in zip(pp.TPDO_COMM, self._tpdo_layouts):
+            cob_id, every = self._od_raw(comm, 1), self._od_raw(comm, 2)
+            if not cob_id & 0x80000000 and 1 <= every <= 240:
+                getters = tuple(self._live_values[v.index] for v in layout.variables)   # all live
+                tpdos.append((cob_id & 0x7FF, every, layout, getters))
+        self._comm = _CommParameters(tuple(tpdos), self._od_raw(pp.PRODUCER_HEARTBEAT_MS.index, 0),
+                                     self._od_raw(pp.CONSUMER_HEARTBEAT_1.index, 1))
+        return self._comm
+
+    def _drop_comm_parameters(self, **_) -> None:
+        # a write callback, run before LocalNode stores the value: the next reader reads it again
+        self._comm = None
+
     def _od_raw(self, index: int, subindex: int):
         """A value as the node holds it: live, else stored by SDO, else the EDS value or
         default. What `node.get_data` gives, decoded, without encoding a default only to
-        decode it again (TPDO parameters are read so on every SYNC)."""
+        decode it again."""
         live = self._live(index, subindex)
         if live is not None:
             return live
@@ -589,8 +636,6 @@ class CanopenPumpFace:
 
     def _live(self, index: int, subindex: int):
         """The raw value of an object that reflects the pump now; None for stored ones."""
-        if index == pp.ERROR_REGISTER.index:
-            return pp.error_register(self.alarm_flags)
         if index == pp.ERROR_HISTORY_COUNT.index:
             if subindex == 0:
                 return len(self._history)
@@ -605,6 +650,7 @@ class CanopenPumpFace:
         Each reads the pump and its config when called: an SDO write replaces the config."""
         pump = self.pump
         return {
+            pp.ERROR_REGISTER.index: lambda: pp.error_register(self.alarm_flags),
             pp.CONCENTRATION.index: lambda: round(pump.config.concentration_mg_ml * pp.CONCENTRATION_WIRE_PER_MG_ML),
             pp.SYRINGE_SIZE.index: lambda: pump.config.syringe_ml,
             pp.SYRINGE_FILL_VOLUME.index: lambda: round(pump.loaded_ml * pp.VOLUME_WIRE_PER_ML),

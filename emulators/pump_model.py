@@ -149,6 +149,7 @@ class Alarm(enum.Enum):
 
 BLOCKING_ALARMS = frozenset({Alarm.OCCLUSION, Alarm.EMPTY, Alarm.COMMS_LOST, Alarm.FAULT})
 _ALWAYS_STOPPING = frozenset({Alarm.OCCLUSION, Alarm.EMPTY, Alarm.FAULT})
+_STOPPING_BY_HOST_LOSS = {"stop": _ALWAYS_STOPPING | {Alarm.COMMS_LOST}, "keep": _ALWAYS_STOPPING}
 
 
 class RefusalCode(enum.Enum):
@@ -212,6 +213,8 @@ def _decimal(value) -> Decimal:
 
 
 def _finite_number(value) -> bool:
+    if type(value) is float:      # the usual case (times every tick): one check
+        return math.isfinite(value)
     return _is_number(value) and math.isfinite(value)
 
 
@@ -456,6 +459,12 @@ class SyringePump:
         return frozenset(self._causes()) if self._powered else frozenset()
 
     @property
+    def host_lost(self) -> bool:
+        """COMMS_LOST's cause is present now (`Alarm.COMMS_LOST in active_alarms`, without
+        working out the other causes: the CAN face asks on every tick)."""
+        return self._powered and self._watchdog_expired()
+
+    @property
     def watchdog_armed(self) -> bool:
         return self._wd_timeout_us is not None
 
@@ -655,9 +664,12 @@ class SyringePump:
             causes.add(Alarm.NEAR_EMPTY)
         if self.pressure_mmhg >= self._threshold_mmhg - 1e-9:
             causes.add(Alarm.OCCLUSION)
-        if self._wd_timeout_us is not None and self._now_us - self._last_alive_us >= self._wd_timeout_us:
+        if self._watchdog_expired():
             causes.add(Alarm.COMMS_LOST)
         return causes
+
+    def _watchdog_expired(self) -> bool:
+        return self._wd_timeout_us is not None and self._now_us - self._last_alive_us >= self._wd_timeout_us
 
     def _update_alarms(self, raised: set) -> None:
         causes = self._causes()
@@ -665,8 +677,7 @@ class SyringePump:
         if new:
             self._latched |= new
             raised |= new
-        stopping = _ALWAYS_STOPPING | ({Alarm.COMMS_LOST} if self.config.on_host_loss == "stop" else set())
-        if self._running and causes & stopping:
+        if self._running and causes & _STOPPING_BY_HOST_LOSS[self.config.on_host_loss]:
             self._running = False
 
     def _next_event_us(self) -> int:

@@ -18,11 +18,9 @@ TREND_COLUMNS = (
 
 
 def _cell(value) -> str:
-    if value is None or (isinstance(value, float) and not math.isfinite(value)):
-        return ""
     if isinstance(value, float):
-        return f"{value:.6g}"
-    return str(value)
+        return f"{value:.6g}" if math.isfinite(value) else ""
+    return "" if value is None else str(value)
 
 
 class TrendWriter:
@@ -36,7 +34,7 @@ class TrendWriter:
         self._file.flush()
 
     def write(self, **row) -> None:
-        self._writer.writerow([_cell(row.get(c)) for c in self.columns])
+        self._writer.writerow(map(_cell, map(row.get, self.columns)))
         self._file.flush()
 
     def close(self) -> None:

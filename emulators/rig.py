@@ -16,7 +16,11 @@ Ts = 1 s. The order of a tick (see also ../shared/DESIGN.md, "Time"):
    after a BIS sample), or the window's wall-clock limit passes (lockstep), or
    the wall clock reaches the next tick (realtime);
 5. the setpoint received in the window is in force over [t_k, t_k+1);
-6. the pump delivers, the trend row of t_k is written, the patient steps.
+6. the pump delivers, the trend row of t_k is taken, the patient steps.
+
+The row of t_k is written by the first serve pass of tick k+1, once that tick's sample
+and frames are out (the controller works on them meanwhile), or at the end of the run;
+the hub's log lines of a pass likewise wait for the next pass's send.
 
 In lockstep the first tick waits until a controller has taken the pump (NMT
 operational or Asena remote control), so start-up times never enter the
@@ -39,6 +43,8 @@ from pathlib import Path
 import can
 
 from emulators.bis_model import BisMonitorModel
+from emulators.canbus import CanHub
+from emulators.canbus_local import LocalCanBus, frame_sender
 from emulators.disturbance import disturbance as disturbance_profile
 from emulators.faults import FaultTimeline, validate_schedule
 from emulators.patient import Patient
@@ -50,7 +56,6 @@ from protocol.links import open_can
 
 log = logging.getLogger("hil.rig")
 
-SYNC_MESSAGE = can.Message(arbitration_id=pump_profile.SYNC_COB_ID, data=b"", is_extended_id=False)
 # Simulation time 0 is this instant on the bus's TIME (CANopen TIME_OF_DAY).
 SIM_EPOCH = datetime.datetime(2026, 1, 1, 8, 0, 0)
 
@@ -140,13 +145,16 @@ def can_time_message(t_s: float) -> can.Message:
 
 
 class TickBatch:
-    """One TCP segment for a tick's frames (TIME, SYNC, TPDOs, heartbeat) on a bus that is
-    python-can's socketcand client (a configured hub, e.g. `hil canbus`): TCP_CORK while
-    they are sent, so the hub and the controller wake once a tick instead of once a frame.
-    The frames and their order are unchanged; any other bus is left alone (the embedded
-    hub's local bus needs none: the hub sends what a serve pass queued in one go)."""
+    """A tick's frames (TIME, SYNC, TPDOs, heartbeat) kept together. On the embedded hub's
+    local bus (LocalCanBus) they are held and then stamped, formatted and forwarded in one
+    pass, not one call each. On a bus that is python-can's socketcand client (a configured
+    hub, e.g. `hil canbus`), one TCP segment: TCP_CORK while they are sent, so the hub and
+    the controller wake once a tick instead of once a frame. The frames and their order are
+    unchanged; any other bus is left alone. The embedded hub sends what it holds at the
+    rig's next serve pass either way."""
 
     def __init__(self, bus):
+        self._local = bus if hasattr(bus, "hold_frames") else None
         # python-can keeps the socket in a name-mangled attribute (as pump_can.bus_fds reads it)
         sock = getattr(bus, "_SocketCanDaemonBus__socket", None)
         self._sock = sock if isinstance(sock, socket.socket) and hasattr(socket, "TCP_CORK") else None
@@ -160,8 +168,12 @@ class TickBatch:
 
     def __enter__(self):
         self._cork(1)
+        if self._local is not None:
+            self._local.hold_frames()
 
     def __exit__(self, *exc) -> None:
+        if self._local is not None:
+            self._local.release_frames()
         self._cork(0)
 
 
@@ -260,6 +272,7 @@ class Rig:
             self.record_dir.mkdir(parents=True, exist_ok=True)
         self.events = EventLog(self.record_dir / "events.jsonl" if self.record_dir else None)
         self.trend = TrendWriter(self.record_dir / "trend.csv") if self.record_dir else None
+        self._trend_row: dict | None = None     # the last tick's row, until _serve writes it
         self.tick_log = TickLog(self.record_dir / "ticks.csv") if config.tick_log else None
         self.pump = SyringePump(config.pump)
         self.patient = simulated_patient(config)
@@ -331,8 +344,6 @@ class Rig:
             if can_config is None:
                 # the hub in this loop (see _serve), stamping with simulation time; the rig's
                 # own node is in-process, the controller connects over TCP (socketcand)
-                from emulators.canbus import CanHub
-                from emulators.canbus_local import LocalCanBus
                 log_path = self.record_dir / "can.log" if self.record_dir else None
                 self.hub = CanHub(log_path=log_path, clock=self._bus_time).open()
                 self.hub.register(self._selector)
@@ -341,6 +352,7 @@ class Rig:
             else:
                 self.bus = open_can(can_config)
             self._tick_batch = TickBatch(self.bus)
+            self._send_frame = frame_sender(self.bus)
             # the face gets the bus through the fault layer (its drop cable); SYNC/TIME do not
             self.can_face = CanopenPumpFace(self.faults.wrap_bus(self.bus), self.pump,
                                             node_id=cfg.pump_node_id, link=self.face_link("pump-can"))
@@ -385,6 +397,9 @@ class Rig:
             hold_s = hub.timeout()
             if hold_s is not None and (timeout_s is None or hold_s < timeout_s):
                 timeout_s = hold_s
+        # The frames and the sample of the tick are out: the controller works on them (on the
+        # other core) while the rig writes the record of the tick before.
+        self._write_trend_row()
         ready = self._selector.select(timeout_s)
         faces = {key.data for key, _ in ready} if ready else ()
         if hub is not None and ready:
@@ -393,7 +408,7 @@ class Rig:
             if face in faces or face is self.can_face:  # python-can buffers frames itself
                 face.service(self.t_s)
         if hub is not None:
-            hub.flush()             # the faces' answers, in one send per client
+            hub.flush(log=False)    # the faces' answers, in one send per client; logged next pass
         return bool(ready)
 
     def _wait_for_control(self) -> None:
@@ -437,7 +452,7 @@ class Rig:
                     with self._tick_batch:
                         if k % TIME_PERIOD_TICKS == 0:
                             self.bus.send(can_time_message(self.t_s))
-                        self.bus.send(SYNC_MESSAGE)
+                        self._send_frame(pump_profile.SYNC_COB_ID, b"")
                         self.can_face.on_sync(self.t_s)  # the hub does not echo our own SYNC
                 if self.serial_face is not None:
                     self.serial_face.publish(self.t_s)
@@ -455,12 +470,13 @@ class Rig:
                     self.event("syringe_swapped", "nurse", volume_ml=self.pump.remaining_ml)
                 if cfg.pump_face == "none":
                     rate_mg_min = rate_at(cfg.rate_profile, self.t_s)
-                self._write_trend(sample, reading, rate_mg_min)
+                self._hold_trend_row(sample, reading, rate_mg_min)
                 self.patient.step(rate_mg_min)
                 self.stats["ticks"] += 1
                 if self.tick_log is not None:
                     self.tick_log.end()
         finally:
+            self._write_trend_row()
             self.faults.finish(self.t_s)
             self.event("rig_end", ticks=self.stats["ticks"], windows_timed_out=self.stats["windows_timed_out"],
                        wall_s=round(time.monotonic() - wall_start, 3))
@@ -498,10 +514,18 @@ class Rig:
                 break
             self._serve(left)
 
-    def _write_trend(self, sample, reading, rate_mg_min: float) -> None:
+    def _hold_trend_row(self, sample, reading, rate_mg_min: float) -> None:
+        """The tick's trend row, as the state is now; written by the next serve pass (or at the
+        end of run), after the next tick's frames went out."""
         if self.trend is not None:
-            self.trend.write(**trend_row(phase_at(self.config.phases, sample.t_s), sample, reading,
-                                         self.pump, rate_mg_min))
+            self._write_trend_row()     # a tick with no serve pass (stopping, a late realtime tick)
+            self._trend_row = trend_row(phase_at(self.config.phases, sample.t_s), sample, reading,
+                                        self.pump, rate_mg_min)
+
+    def _write_trend_row(self) -> None:
+        row, self._trend_row = self._trend_row, None
+        if row is not None:
+            self.trend.write(**row)
 
     def close(self) -> None:
         for face in self.faces:

@@ -163,10 +163,27 @@ class TrendBlock:
                     emglow_db: float | None = None, sqi_pct: float | None = None,
                     bis_bits: int = 0, artifact_mask: int = 0) -> TrendBlock:
         """Build from engineering units (rounded to the field's resolution; None -> sentinel)."""
-        return cls(_raw(sr_pct, 10, "sr_pct"), _raw(sef_hz, 100, "sef_hz"), bis_bits,
-                   _raw(bis, 10, "bis"), _raw(bis_alt, 10, "bis_alt"), _raw(bis_alt2, 10, "bis_alt2"),
-                   _raw(totpow_db, 100, "totpow_db"), _raw(emglow_db, 100, "emglow_db"),
-                   _raw(sqi_pct, 10, "sqi_pct", signed32=True), artifact_mask)
+        return cls(*cls.fields_from_values(sr_pct=sr_pct, sef_hz=sef_hz, bis=bis, bis_alt=bis_alt,
+                                           bis_alt2=bis_alt2, totpow_db=totpow_db, emglow_db=emglow_db,
+                                           sqi_pct=sqi_pct, bis_bits=bis_bits, artifact_mask=artifact_mask))
+
+    @staticmethod
+    def fields_from_values(*, sr_pct: float | None = None, sef_hz: float | None = None,
+                           bis: float | None = None, bis_alt: float | None = None,
+                           bis_alt2: float | None = None, totpow_db: float | None = None,
+                           emglow_db: float | None = None, sqi_pct: float | None = None,
+                           bis_bits: int = 0, artifact_mask: int = 0) -> tuple:
+        """from_values' raw fields, in wire order (the artifact mask last), with no block built."""
+        return (_raw(sr_pct, 10, "sr_pct"), _raw(sef_hz, 100, "sef_hz"), bis_bits,
+                _raw(bis, 10, "bis"), _raw(bis_alt, 10, "bis_alt"), _raw(bis_alt2, 10, "bis_alt2"),
+                _raw(totpow_db, 100, "totpow_db"), _raw(emglow_db, 100, "emglow_db"),
+                _raw(sqi_pct, 10, "sqi_pct", signed32=True), artifact_mask)
+
+    def fields(self) -> tuple:
+        """The raw fields in wire order."""
+        return (self.sr_deci_pct, self.sef95_centi_hz, self.bis_bits, self.bis_deci, self.bis_alt_deci,
+                self.bis_alt2_deci, self.totpow_centi_db, self.emglow_centi_db, self.sqi_deci_pct,
+                self.artifact_mask)
 
     @property
     def no_bis(self) -> bool:
@@ -243,19 +260,11 @@ class ProcessedVars:
         return self.channels[2]
 
     def encode_body(self) -> bytes:
-        d = self.dsc
-        body = DscInfo.STRUCT.pack(d.dsc_id, d.dsc_id_legal, d.pic_id, d.pic_id_legal,
-                                   d.channel_count, d.quick_test_result, d.gain_num, d.gain_div,
-                                   d.offset_num, d.offset_div)
-        for block in self.impedance:
-            body += ImpedanceBlock.STRUCT.pack(block.value_deci_kohm, block.test_result)
-        body += _MASKS.pack(self.filter_setting, self.smoothing_setting,
-                            self.spectral_artifact_mask, self.bispectral_artifact_mask)
-        for t in self.channels:
-            body += TrendBlock.STRUCT.pack(t.sr_deci_pct, t.sef95_centi_hz, t.bis_bits, t.bis_deci,
-                                           t.bis_alt_deci, t.bis_alt2_deci, t.totpow_centi_db,
-                                           t.emglow_centi_db, t.sqi_deci_pct, t.artifact_mask)
-        return body
+        return _PROCESSED_VARS_BODY.pack(*_processed_vars_fields(
+            self.dsc, [(b.value_deci_kohm, b.test_result) for b in self.impedance],
+            (self.filter_setting, self.smoothing_setting, self.spectral_artifact_mask,
+             self.bispectral_artifact_mask),
+            [t.fields() for t in self.channels]))
 
     @classmethod
     def decode_body(cls, data: bytes) -> ProcessedVars:
@@ -268,6 +277,24 @@ class ProcessedVars:
         channels = tuple(TrendBlock(*TrendBlock.STRUCT.unpack_from(data, 48 + 24 * i))
                          for i in range(3))
         return cls(dsc, impedance, *masks, channels)
+
+
+# The 120-byte body in one struct: DscInfo, two ImpedanceBlocks, settings and masks, three TrendBlocks.
+_PROCESSED_VARS_BODY_FORMAT = "".join(s.format.lstrip("<") for s in (
+    DscInfo.STRUCT, ImpedanceBlock.STRUCT, ImpedanceBlock.STRUCT, _MASKS,
+    TrendBlock.STRUCT, TrendBlock.STRUCT, TrendBlock.STRUCT))
+_PROCESSED_VARS_BODY = struct.Struct("<" + _PROCESSED_VARS_BODY_FORMAT)
+
+
+def _processed_vars_fields(dsc: DscInfo, impedance, settings, channels) -> tuple:
+    """PROCESSED_VARS's fields in wire order, from impedance as two (value_deci_kohm,
+    test_result) pairs, settings as (filter, smoothing, spectral and bispectral artifact
+    masks) and channels as three TrendBlock field tuples (TrendBlock.fields)."""
+    (value_1, test_1), (value_2, test_2) = impedance
+    ch1, ch2, ch12 = channels
+    return (dsc.dsc_id, dsc.dsc_id_legal, dsc.pic_id, dsc.pic_id_legal, dsc.channel_count,
+            dsc.quick_test_result, dsc.gain_num, dsc.gain_div, dsc.offset_num, dsc.offset_div,
+            value_1, test_1, value_2, test_2, *settings, *ch1, *ch2, *ch12)
 
 
 # --- REVISION_INFO (1102), 28 bytes -----------------------------------------
@@ -445,6 +472,24 @@ def encode(message: Packet) -> bytes:
                                       len(body))
         return encode_frame(message.frame_seq, FrameType.DATA, header + body)
     raise TypeError(f"not a BIS binary message: {message!r}")
+
+
+# A whole PROCESSED_VARS frame but its checksum: start, seq, length, type, payload header, body.
+_PROCESSED_VARS_FRAME = struct.Struct("<2sHHHIIHH" + _PROCESSED_VARS_BODY_FORMAT)
+_CHECKSUM = struct.Struct("<H")
+
+
+def encode_processed_vars(frame_seq: int, msg_seq: int, *, dsc: DscInfo, impedance, settings,
+                          channels) -> bytes:
+    """encode(packet(ProcessedVars(...), frame_seq=frame_seq, msg_seq=msg_seq)) in one
+    struct.pack, from the fields as _processed_vars_fields takes them: a monitor sends one
+    every second, and building the message, its seven blocks and the packet cost more than
+    the packing."""
+    frame = _PROCESSED_VARS_FRAME.pack(
+        START, frame_seq, PAYLOAD_HEADER_SIZE + ProcessedVars.SIZE, FrameType.DATA, Routing.DATA,
+        MessageId.PROCESSED_VARS, msg_seq, ProcessedVars.SIZE,
+        *_processed_vars_fields(dsc, impedance, settings, channels))
+    return frame + _CHECKSUM.pack(checksum(frame[2:]))
 
 
 # --- decoder ----------------------------------------------------------------

@@ -8,7 +8,8 @@ from hypothesis import strategies as st
 from protocol.bis_binary import (
     FRAME_OVERHEAD, HOST_REQUEST_DATA_LENGTH, MAX_PAYLOAD, Ack, BisBinaryDecoder, DataPacket,
     DscInfo, HostRequest, ImpedanceBlock, MessageId, Nak, OtherMessage, ProcessedVars,
-    RevisionInfo, TrendBlock, encode, encode_frame, packet, revision_bytes, revision_text,
+    RevisionInfo, TrendBlock, encode, encode_frame, encode_processed_vars, packet, revision_bytes,
+    revision_text,
 )
 
 SETTINGS = settings(max_examples=80, deadline=None,
@@ -83,6 +84,17 @@ def test_processed_vars_is_120_bytes_in_the_documented_order():
     assert struct.unpack_from("<H", frame, len(frame) - 2)[0] == sum(frame[2:-2]) & 0xFFFF
 
 
+@SETTINGS
+@given(processed_vars, u(16), u(16))
+def test_the_one_pack_processed_vars_encoder_gives_the_frames_encode_gives(pv, frame_seq, msg_seq):
+    fast = encode_processed_vars(
+        frame_seq, msg_seq, dsc=pv.dsc, impedance=[(b.value_deci_kohm, b.test_result) for b in pv.impedance],
+        settings=(pv.filter_setting, pv.smoothing_setting, pv.spectral_artifact_mask,
+                  pv.bispectral_artifact_mask),
+        channels=[t.fields() for t in pv.channels])
+    assert fast == encode(packet(pv, frame_seq=frame_seq, msg_seq=msg_seq))
+
+
 def test_engineering_units_and_invalid_sentinels():
     t = TrendBlock(sr_deci_pct=125, sef95_centi_hz=1450, bis_bits=0, bis_deci=453,
                    bis_alt_deci=-3277, bis_alt2_deci=-3276, totpow_centi_db=6091,
@@ -101,6 +113,8 @@ def test_from_values_round_trips_through_the_accessors():
     assert (t.bis_deci, t.sqi_deci_pct, t.emglow_centi_db, t.sef95_centi_hz) == (453, 985, 3012, 1455)
     assert (t.bis, t.sqi_pct, t.emglow_db, t.sr_pct, t.sef_hz) == (45.3, 98.5, 30.12, 0.0, 14.55)
     assert t.totpow_db is None and t.totpow_centi_db == -32768
+    assert TrendBlock.fields_from_values(bis=45.3, sqi_pct=98.5, artifact_mask=7) == TrendBlock.from_values(
+        bis=45.3, sqi_pct=98.5, artifact_mask=7).fields()
     with pytest.raises(ValueError):
         TrendBlock.from_values(bis=4000.0)
 

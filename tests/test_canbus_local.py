@@ -82,6 +82,31 @@ def test_the_local_bus_sends_through_the_hub_and_a_pass_goes_out_in_one_send(emb
         "(7.000000) can0 100#010203040506", "(7.000000) can0 080#", "(7.000000) can0 1ABCDEF0#FF"]
 
 
+def test_frames_held_by_the_local_bus_go_out_at_release_in_order_and_the_log_can_wait(embedded, tmp_path):
+    hub, sel, bus, raw, sim = embedded
+    sim[0] = 3.0
+    bus.hold_frames()                       # as the rig holds a tick's frames (TickBatch)
+    bus.send_frame(0x80, b"")
+    bus.send(can.Message(arbitration_id=0x190, data=b"\x01\x02", is_extended_id=False))
+    bus.send_frame(0x710, b"\x05")
+    hub.flush()
+    time.sleep(0.05)
+    assert read_lines(raw) == []            # held
+    bus.release_frames()
+    hub.flush(log=False)
+    time.sleep(0.05)
+    got = [convert_ascii_message_to_can_message(line) for line in read_lines(raw)]
+    assert [(m.arbitration_id, bytes(m.data), m.timestamp) for m in got] == [
+        (0x80, b"", 3.0), (0x190, b"\x01\x02", 3.0), (0x710, b"\x05", 3.0)]
+    assert (tmp_path / "can.log").read_text() == ""     # written with the next flush that logs
+    hub.flush()
+    assert (tmp_path / "can.log").read_text().splitlines() == [
+        "(3.000000) can0 080#", "(3.000000) can0 190#0102", "(3.000000) can0 710#05"]
+    bus.shutdown()
+    with pytest.raises(can.CanOperationError):
+        bus.send_frame(0x80, b"")
+
+
 def test_what_tcp_clients_send_reaches_the_local_bus_stamped_by_the_hub_clock(embedded, tmp_path):
     hub, sel, bus, raw, sim = embedded
     sim[0] = 12.0
@@ -211,6 +236,33 @@ def test_the_rig_embeds_the_hub_in_its_own_loop(tmp_path):
     finally:
         rig.close()
     assert (tmp_path / "rec" / "can.log").read_text() == f"(0.000000) can0 {0x700 + rig.config.pump_node_id:03X}#00\n"
+
+
+def test_a_rig_ended_by_an_exception_leaves_every_tick_in_the_trend_and_the_can_log(tmp_path):
+    """The rig writes a tick's trend row and log lines after the next tick's frames went out:
+    what was held must still reach the record when the run ends early."""
+    from emulators.patient import table_patient
+    from emulators.rig import Rig, RigConfig
+    rig = Rig(RigConfig(patient=table_patient(13), duration_s=50, pump_face="can", bis_monitor=False,
+                        run_dir=tmp_path, record_dir=tmp_path / "rec", control=False, wait_for_control=False))
+    step = rig.patient.step
+
+    def step_failing_at_tick_7(rate_mg_min):
+        if rig.tick == 7:
+            raise RuntimeError("the model failed")
+        return step(rate_mg_min)
+    rig.patient.step = step_failing_at_tick_7
+    try:
+        rig.open()
+        with pytest.raises(RuntimeError):
+            rig.run()
+    finally:
+        rig.close()
+    rows = (tmp_path / "rec" / "trend.csv").read_text().splitlines()[1:]
+    assert [int(row.split(",")[0]) for row in rows] == list(range(8))     # tick 7 was taken before the step
+    syncs = [m.timestamp for m in can.LogReader(str(tmp_path / "rec" / "can.log"))
+             if m.arbitration_id == pp.SYNC_COB_ID]
+    assert syncs == [float(k) for k in range(8)]
 
 
 def test_two_lockstep_sessions_of_one_scenario_give_the_same_can_log(tmp_path):

@@ -651,6 +651,37 @@ def test_faulty_bus_loses_frames_at_its_rate_and_delays_in_simulation_time(virtu
     assert bus.counts["tx_frames_delayed"] == 1 and bus.counts["rx_frames_delayed"] == 1
 
 
+def test_faulty_bus_send_frame_is_send_of_the_message_under_every_fault(virtual_bus):
+    from emulators.faults import LinkEffect
+    inner, other = virtual_bus
+    clock = Clock()
+    by_message, by_frame = FaultyBus(inner, clock), FaultyBus(inner, clock)
+    by_frame.send_frame(0x190, b"\x01")                # no fault: straight on, counted
+    msg = other.recv(0.5)
+    assert (msg.arbitration_id, bytes(msg.data), msg.is_extended_id) == (0x190, b"\x01", False)
+    assert by_frame.counts == {"tx_frames": 1}
+    for bus in (by_message, by_frame):                  # the same seeded loss draws the same frames
+        bus.add(LinkEffect("e1", "loss", rate=0.3, seed="x"))
+    sent = {}
+    for bus, send in ((by_message, lambda i: by_message.send(can.Message(
+            arbitration_id=0x290, data=i.to_bytes(2, "little"), is_extended_id=False))),
+            (by_frame, lambda i: by_frame.send_frame(0x290, i.to_bytes(2, "little")))):
+        for i in range(300):
+            send(i)
+        sent[bus] = []
+        while (msg := other.recv(0.05)) is not None:
+            sent[bus].append(int.from_bytes(msg.data, "little"))
+    assert sent[by_frame] == sent[by_message] and 0 < len(sent[by_frame]) < 300
+    assert by_frame.counts["tx_frames_lost"] == by_message.counts["tx_frames_lost"]
+    by_frame.effects.clear()
+    by_frame.add(LinkEffect("e2", "delay", delay_ms=1000, seed="y"))
+    by_frame.send_frame(0x390, b"\x03")                # held, as send holds it
+    assert other.recv(0.05) is None
+    clock.t_s = 1.0
+    by_frame.flush()
+    assert other.recv(0.5).arbitration_id == 0x390 and by_frame.counts["tx_frames_delayed"] == 1
+
+
 # --- the timeline and the schema ----------------------------------------------------------------
 
 class FakeModel:

@@ -213,6 +213,7 @@ def test_sigterm_ends_the_rig_cleanly_with_a_complete_record(tmp_path):
     assert text.endswith("\n") and len(text.splitlines()) > 5
     events = [json.loads(line) for line in (record / "events.jsonl").read_text().splitlines()]
     assert events[-1]["kind"] == "rig_end" and any(e["kind"] == "signal" for e in events)
+    assert len(text.splitlines()) == 1 + events[-1]["ticks"]     # a row for every tick run
     assert not (tmp_path / "endpoints.json").exists()
 
 
