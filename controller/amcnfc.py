@@ -147,26 +147,28 @@ class AMCNFC:
     def error(self, bis: float) -> float:
         return (self.target_bis - bis) / 100.0
 
-    def output(self, e: float) -> float:
-        """u = mu alpha X, the TSK output before scaling and limits."""
-        mu = memberships(e, self.settings.e_m)
+    def output(self, e: float, mu: tuple[float, float, float] | None = None) -> float:
+        """u = mu alpha X, the TSK output before scaling and limits (mu: e's memberships,
+        if the caller has them)."""
+        if mu is None:
+            mu = memberships(e, self.settings.e_m)
         return sum(m * (a * e + b) for m, (a, b) in zip(mu, self.alpha))
 
     def update(self, bis: float, t_s: float) -> float:
         s = self.settings
         e = self.error(bis)
+        mu = memberships(e, s.e_m)      # once: the adaptation and the output both need them
         dt = 0.0 if self._t_prev_s is None else min(s.max_dt_s, max(0.0, t_s - self._t_prev_s))
         self._t_prev_s = t_s
         if dt > 0.0:
-            self._adapt(e, dt)
-        self.u = self.output(e)
+            self._adapt(e, dt, mu)
+        self.u = self.output(e, mu)
         self.rate_mg_min = clip(s.rate_scale_mg_min * self.u, s.rate_min_mg_min, s.rate_max_mg_min)
         return self.rate_mg_min
 
-    def _adapt(self, e: float, dt: float) -> None:
+    def _adapt(self, e: float, dt: float, mu: tuple[float, float, float]) -> None:
         s = self.settings
-        mu = memberships(e, s.e_m)
-        u = self.output(e)
+        u = self.output(e, mu)
         r = e
         # dJ/du: k r dr/du + K u, with sign(dr/du) = -plant_sign (dr/dE = -1/100).
         dj_du = -s.plant_sign * s.k * r + s.K * u

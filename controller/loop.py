@@ -50,6 +50,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import functools
 import json
 import math
 import os
@@ -171,8 +172,10 @@ _FIELD_NAMES: dict[type, tuple[str, ...]] = {}   # a dataclass type -> its field
 
 
 def _jsonable(value):
-    # Every record goes through here: the common types first, by exact type
-    # (an Enum, a subclass or anything else takes the general path below).
+    # What a record's value is written as (objects the C encoder does not know, and
+    # whole records holding a non-finite float, come here; see _encode): the common
+    # types first, by exact type (an Enum, a subclass or anything else takes the
+    # general path below).
     kind = type(value)
     if kind is str or kind is int or kind is bool or value is None:
         return value
@@ -204,6 +207,44 @@ def _jsonable(value):
 _ENCODER = json.JSONEncoder(allow_nan=False, separators=(",", ":"))
 
 
+def _json_default(value):
+    """For the C encoder, what it does not know: a dataclass seen before field by field
+    (the values go back to the encoder), a set sorted, anything else as _jsonable makes it."""
+    kind = type(value)
+    names = _FIELD_NAMES.get(kind)
+    if names is not None:
+        return {name: getattr(value, name) for name in names}
+    if kind is frozenset or kind is set:      # the alarm names of every pump_status record
+        return sorted(_jsonable(v) for v in value)
+    return _jsonable(value)
+
+
+# json's C encoder, made once (JSONEncoder.encode makes one per call: a third of a
+# small record's cost), taking the plain values itself (str, int, finite float, bool,
+# None, lists, tuples, dicts) and asking _json_default only for the others: five
+# records a CAN tick, which cost a sixth of the controller's CPU when every value went
+# through _jsonable. No circular check: the loop's records are trees.
+_C_MAKE_ENCODER = getattr(json.encoder, "c_make_encoder", None)
+if _C_MAKE_ENCODER is not None:
+    _fast_chunks = _C_MAKE_ENCODER(None, _json_default, json.encoder.encode_basestring_ascii, None,
+                                   ":", ",", False, False, False)
+
+    def _fast_encode(record: dict) -> str:
+        return "".join(_fast_chunks(record, 0))
+else:   # a Python without json's C accelerator
+    _fast_encode = json.JSONEncoder(allow_nan=False, separators=(",", ":"), default=_json_default).encode
+
+
+def _encode(record: dict) -> str:
+    """The record's JSON text, as _ENCODER.encode(_jsonable(record)) gives it as long as
+    the dicts it holds have no bool or None keys, as the loop's have not (_jsonable
+    writes keys with str(), the encoder those as true, false, null)."""
+    try:
+        return _fast_encode(record)
+    except (ValueError, TypeError):   # a non-finite float, a key of another type: as _jsonable says
+        return _ENCODER.encode(_jsonable(record))
+
+
 class ControlLog:
     """JSON lines. `target`: a path, a text file, or None (stdout).
 
@@ -222,20 +263,20 @@ class ControlLog:
             self._file, self._own = target, False
         else:
             self._file, self._own = open(target, "a", encoding="utf-8"), True
-        self._pending: list[dict] = []
+        self._pending: list[tuple[str, float | None, float, dict]] = []   # (kind, t_s, wall, fields)
         self.records = 0
 
     def write(self, kind: str, t_s: float | None, **fields) -> None:
-        record = {"kind": kind, "t_s": t_s, "wall_s": round(self._wall(), 6)}
-        record.update(fields)
-        self._pending.append(record)
+        # the wall clock now; rounding (a microsecond each) waits for flush
+        self._pending.append((kind, t_s, self._wall(), fields))
         self.records += 1
 
     def flush(self) -> None:
         if not self._pending:
             return
         # encoded only now: what the loop logs is immutable or made fresh for the record
-        lines = [_ENCODER.encode(_jsonable(record)) + "\n" for record in self._pending]
+        lines = [_encode({"kind": kind, "t_s": t_s, "wall_s": round(wall, 6), **fields}) + "\n"
+                 for kind, t_s, wall, fields in self._pending]
         self._pending.clear()
         self._file.write("".join(lines))
         self._file.flush()
@@ -278,6 +319,7 @@ _ASENA_ALARM_NAMES = {AsenaAlarm.OCCLUSION: "occlusion", AsenaAlarm.EMPTY: "empt
                       AsenaAlarm.LOW_BATTERY: "battery_low", AsenaAlarm.FAULT: "fault"}
 
 
+@functools.lru_cache(maxsize=256)    # the flags seldom change: one look-up a tick, not a scan of pp.Alarm
 def can_alarm_names(flags: int | None) -> frozenset[str]:
     """Alarm flags (0x2115) as the supervisor's lower-case names."""
     flags = flags or 0

@@ -5,9 +5,10 @@ Time is the bus's: the SYNC count (one SYNC per simulation tick, Ts = 1 s),
 never the wall clock; the client's own heartbeat is produced on SYNC, not by
 canopen's wall-clock heartbeat thread.
 
-No reader thread: the caller's thread reads the bus (`bus.recv`) and hands
-every frame, in bus order, to the network's listeners (canopen's
-`Network.notify`: TPDO, EMCY, heartbeat and SDO-response subscribers), inside
+No reader thread: the caller's thread reads the bus (a socketcand bus's TCP
+socket directly, any other through `bus.recv`) and hands every frame, in bus
+order, to the network's subscribers (canopen's `Network.notify`: TPDO, EMCY,
+heartbeat, SYNC and SDO-response subscribers), inside
 the calls that wait for something: `wait_sync`, `wait_status`, `connect`, any
 SDO transfer (the SDO client's `read_response` reads the bus while it waits,
 so `client.node.sdo[...]` works at any time), and `poll` / `emergencies`
@@ -28,7 +29,7 @@ Use, one control cycle per SYNC:
 
 - The heartbeat is due when `wait_sync` hands a SYNC to the control loop
   (every `heartbeat_period_syncs`) and leaves just before that cycle's RPDO,
-  in the same TCP segment on a socketcand bus (TCP_CORK around the two sends);
+  in the same TCP segment on a socketcand bus (one send for the two);
   a cycle with no command sends it at the next `wait_sync`. A loop that hangs
   stops the heartbeat and the pump declares the controller lost (consumer
   time `consumer_timeout_ms` of bus time, written to the pump's 0x1016 at connect).
@@ -58,8 +59,10 @@ import logging
 import math
 import select
 import socket
+import struct
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass
 
 import can
@@ -77,8 +80,15 @@ DEFAULT_BOOTUP_WAIT_S = 1.0
 DEFAULT_SDO_TIMEOUT_S = 1.0
 DEFAULT_STATUS_WAIT_S = 0.05
 DEAD_BUS_WAIT_S = 0.1        # wall: one wait_sync on a closed bus (no spinning, no long block)
-MAX_FRAMES_PER_BATCH = 256   # frames read per turn at the bus before waiters look again
+MAX_FRAMES_PER_BATCH = 256   # frames handed on per turn at the bus before waiters look again
+SOCKETCAND_RECV_BYTES = 65536
+SOCKETCAND_MAX_PARTIAL = 200  # chars of an unfinished "< ... >" kept (python-can's limit)
 _STOPPING_FLAGS = int(pp.STOPPING_ALARMS | pp.Alarm.COMMS_LOST)
+# the command bits as plain ints: IntFlag arithmetic runs Python code for every & and |
+_START, _STOP = int(pp.Command.START), int(pp.Command.STOP)
+_ACK_ALARMS, _CLEAR_VOLUME = int(pp.Command.ACK_ALARMS), int(pp.Command.CLEAR_VOLUME)
+_PULSE_BITS = (_ACK_ALARMS, _CLEAR_VOLUME)
+_INFUSING = int(pp.Status.INFUSING)
 
 
 class PumpNotResponding(RuntimeError):
@@ -158,6 +168,105 @@ class PumpEmergency:
         return pp.Alarm(self.alarm_flags or 0)
 
 
+class _PdoLayout:
+    """A PDO's static mapping (from the EDS) as one struct.Struct: the values canopen's
+    per-variable decode_raw and raw setter give, in one call (three TPDOs are decoded
+    and one RPDO encoded every SYNC)."""
+
+    def __init__(self, pdo):
+        formats, offset = [], 0
+        for var in pdo.map:
+            packer = var.od.STRUCT_TYPES.get(var.od.data_type)
+            if (var.offset != offset or var.length % 8 or var.length != len(var.od)
+                    or type(packer) is not struct.Struct):
+                raise ValueError(f"{pdo.name}: {var.name} is not a whole number at a byte "
+                                 "boundary (the client packs its PDOs with struct)")
+            formats.append(packer.format.lstrip("<"))
+            offset += var.length
+        self.indices = tuple(var.index for var in pdo.map)
+        self.struct = struct.Struct("<" + "".join(formats))
+
+    def decode(self, data) -> dict[int, int | float] | None:
+        """{object index: raw value}; None if the frame is shorter than the mapping."""
+        if len(data) < self.struct.size:
+            return None
+        return dict(zip(self.indices, self.struct.unpack_from(data)))
+
+    def encode(self, values: dict[int, int]) -> bytes:
+        try:
+            return self.struct.pack(*[values[index] for index in self.indices])
+        except struct.error:
+            raise ValueError("Value does not fit in specified type") from None   # as encode_raw
+
+
+def socketcand_send_text(can_id: int, data: bytes) -> str:
+    """A frame as python-can's socketcand client sends it
+    (convert_can_message_to_ascii_message of canopen's can.Message)."""
+    ident = f"{can_id & 0x1FFFFFFF:08X}" if can_id > 0x7FF else f"{can_id:03X}"
+    return f"< send {ident} {len(data):X} {' '.join(f'{x:x}' for x in data)} >"
+
+
+class _SocketcandReader:
+    """Frames straight from python-can's socketcand TCP socket, the client being its
+    only reader.
+
+    python-can's SocketCanDaemonBus.recv builds a can.Message per frame through a
+    general parser, and canopen's listener takes it apart again: about a tenth of a
+    lockstep tick for the 5 frames of a SYNC. Here one recv takes what the socket
+    holds and each "< frame ID SECONDS HEX >" becomes (can_id, data, timestamp), the
+    arguments of canopen's Network.notify. As python-can: TCP_QUICKACK after each
+    read with tcp_tune; error frames are dropped (canopen's listener drops them) and
+    other messages logged."""
+
+    def __init__(self, sock: socket.socket, quickack: bool):
+        self.sock = sock
+        self.quickack = quickack and hasattr(socket, "TCP_QUICKACK")
+        self._partial = ""       # the start of a message whose ">" has not come yet
+        self._poll = select.poll()   # registered once: cheaper than a select per look
+        self._poll.register(sock, select.POLLIN)
+
+    def read(self, timeout_s: float) -> list[tuple[int, bytearray, float]] | None:
+        """The frames in what the socket holds, waiting up to timeout_s (wall) for some
+        bytes ([] if none came, or not a whole frame); None when the peer closed."""
+        sock = self.sock
+        try:
+            if not self._poll.poll(max(0.0, timeout_s) * 1000.0):   # ms, rounded up
+                return []
+            data = sock.recv(SOCKETCAND_RECV_BYTES, socket.MSG_DONTWAIT)
+        except (BlockingIOError, InterruptedError):
+            return []
+        except (OSError, ValueError):    # reset, or closed here (poll: POLLNVAL)
+            return None
+        if not data:
+            return None
+        if self.quickack:
+            try:
+                sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_QUICKACK, 1)
+            except OSError:
+                pass
+        *messages, self._partial = (self._partial + data.decode("ascii", "replace")).split(">")
+        if len(self._partial) > SOCKETCAND_MAX_PARTIAL:
+            log.warning("socketcand: no end to %r...: dropped", self._partial[:40])
+            self._partial = ""
+        frames = []
+        for message in messages:
+            parts = message.split()         # "<", "frame", ID, SECONDS[, HEX]
+            if parts and parts[0] != "<":   # bytes before the "<": dropped, as python-can does
+                parts = message[message.find("<"):].split()
+            n = len(parts)
+            if (n == 4 or n == 5) and parts[1] == "frame" and parts[0] == "<":
+                try:
+                    frames.append((int(parts[2], 16), bytearray.fromhex(parts[4]) if n == 5 else bytearray(),
+                                   float(parts[3])))
+                    continue
+                except ValueError:
+                    pass
+            elif n > 1 and parts[1] == "error":
+                continue
+            log.warning("socketcand: not a frame: %r", message + ">")
+        return frames
+
+
 def _check_int(name: str, value, low: int, high: int) -> int:
     if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
         raise ValueError(f"{name}: must be an integer {low}..{high}, got {value!r}")
@@ -190,7 +299,7 @@ class CanopenPumpClient:
         self.stats = {"syncs": 0, "syncs_skipped": 0, "tpdo_malformed": 0, "time_malformed": 0,
                       "heartbeats_tx": 0, "rpdo_tx": 0, "bootups_seen": 0, "bus_errors": 0}
 
-        self._lock = threading.Condition()
+        self._lock = threading.Lock()       # state shared with threads other than the reader
         self._sync_count = -1               # count of the latest SYNC seen (first SYNC = 0)
         self._handed_sync = -1              # the latest SYNC wait_sync returned
         self._last_heartbeat_sent_sync: int | None = None
@@ -201,29 +310,36 @@ class CanopenPumpClient:
         self._rebooted = False
         self._seen_pump = threading.Event()
         self._tpdo: dict[int, tuple[int, dict]] = {}   # TPDO number -> (sync, {index: raw})
+        self._status: PumpCanStatus | None = None      # built from _tpdo when first asked for
         self._emergencies: list[PumpEmergency] = []
         self._time_unix_s: float | None = None
         self._time_sync: int | None = None
         self._prev_word = 0
-        self._pulses = pp.Command(0)
+        self._pulses = 0
         self._setpoint_raw = 0
 
         # Reading the bus (see the module's docstring): one reader at a time.
-        self._bus_cond = threading.Condition()
+        self._bus_lock = threading.Lock()
+        self._bus_cond = threading.Condition(self._bus_lock)
+        self._bus_waiters = 0               # threads waiting for their turn (notified only then)
         self._reader: int | None = None     # thread ident of the one reading the bus now
         self._turns = 0                     # its nested turns (a handler that waits reads too)
         self._bus_closed = False
-        self._drained = False               # python-can's buffer was found empty by the last read
+        self._frames: deque[tuple[int, bytearray, float]] = deque()   # read, not yet handed on
 
         self.network = canopen.Network()   # never network.connect(): no Notifier thread
         self.network.bus = open_can(can_config)
         # python-can's socketcand client keeps its TCP socket in a name-mangled attribute
-        # (the rig's pump_can.bus_fds reads it the same way). With it: EOF is seen at
-        # once, and TCP_CORK puts the heartbeat and the RPDO in one segment. Without it
-        # (python-can renamed it, or another interface) bus.recv waits as usual.
-        sock = getattr(self.network.bus, "_SocketCanDaemonBus__socket", None)
+        # (the rig's pump_can.bus_fds reads it the same way). With it the client reads
+        # the frames itself (_SocketcandReader; EOF is seen at once) and writes the
+        # heartbeat and the RPDO in one send. Without it (python-can renamed it, or
+        # another interface) python-can's bus.recv and bus.send serve as usual.
+        bus = self.network.bus
+        sock = getattr(bus, "_SocketCanDaemonBus__socket", None)
         self._sock = sock if isinstance(sock, socket.socket) else None
-        self._cork_ok = self._sock is not None and hasattr(socket, "TCP_CORK")
+        self._tcp_quickack = bool(getattr(bus, "_SocketCanDaemonBus__tcp_tune", False))
+        self._socketcand = (_SocketcandReader(self._sock, self._tcp_quickack)
+                            if self._sock is not None else None)
         self.node = canopen.RemoteNode(self.node_id, str(eds_path))
         self.node.sdo.RESPONSE_TIMEOUT = sdo_timeout_s
         # SDO answers are read by the thread waiting for them (canopen's read_response
@@ -235,12 +351,23 @@ class CanopenPumpClient:
         self.node.emcy.add_callback(self._on_emcy)
         self.network.subscribe(pp.SYNC_COB_ID, self._on_sync)
         self.network.subscribe(pp.TIME_COB_ID, self._on_time)
-        # PDO layouts from the EDS (static mappings: no SDO needed)
+        # PDO layouts from the EDS (static mappings: no SDO needed). The TPDOs come to
+        # _on_tpdo straight from the network, not through canopen's PdoMap.on_message
+        # (its lock, notify and bookkeeping, three times a SYNC, served no one here).
         self.node.tpdo.read(from_od=True)
         self.node.rpdo.read(from_od=True)
         for number, pdo in self.node.tpdo.map.items():
-            pdo.add_callback(lambda pdo, number=number: self._on_tpdo(number, pdo))
-        self._rpdo = self.node.rpdo[1]
+            if pdo.enabled:
+                self.network.unsubscribe(pdo.cob_id, pdo.on_message)
+                layout = _PdoLayout(pdo)
+                self.network.subscribe(pdo.cob_id, lambda can_id, data, timestamp, number=number,
+                                       layout=layout: self._on_tpdo(number, layout, data))
+        rpdo = self.node.rpdo[1]
+        self._rpdo_cob_id = rpdo.cob_id
+        self._rpdo_layout = _PdoLayout(rpdo)
+        if sorted(self._rpdo_layout.indices) != sorted((pp.COMMAND_WORD.index, pp.RATE_SETPOINT.index)):
+            raise ValueError(f"{eds_path}: RPDO1 must map the command word and the rate setpoint, "
+                             f"maps {[hex(i) for i in self._rpdo_layout.indices]}")
 
     # ----- bring-up ------------------------------------------------------------------
     def connect(self) -> PumpInfo:
@@ -284,6 +411,7 @@ class CanopenPumpClient:
             self.info = info
             self._prev_word = 0          # the pump's previous word is 0 after boot-up
             self._tpdo.clear()           # status from before a reboot is no longer true
+            self._status = None
             self._rebooted = False
             self._ready = True
         self.node.nmt.state = "OPERATIONAL"
@@ -363,56 +491,58 @@ class CanopenPumpClient:
         raw = pp.setpoint_wire(info.mg_min_to_ml_h(rate_mg_min), info.rate_min_ml_h)
         word = 0
         status = self.status
-        if status is None or not status.infusing:
+        if status is None or not status.status_word & _INFUSING:
             blocked = status is not None and (status.alarm_flags or 0) & _STOPPING_FLAGS
-            if not blocked and not self._prev_word & pp.Command.START:
-                word |= pp.Command.START     # an edge: the previous word had START low
+            if not blocked and not self._prev_word & _START:
+                word |= _START               # an edge: the previous word had START low
         self._send_rpdo(word, raw)
         return pp.wire_to_rate_ml_h(raw)
 
     def command_stop(self) -> None:
         """Send one RPDO1 holding STOP (the setpoint is left as it was)."""
         self._require_ready()
-        self._send_rpdo(int(pp.Command.STOP), self._setpoint_raw)
+        self._send_rpdo(_STOP, self._setpoint_raw)
 
     def acknowledge_alarms(self) -> None:
         """ACK_ALARMS goes (as an edge) into the next command_rate/command_stop RPDO."""
-        self._pulses |= pp.Command.ACK_ALARMS
+        self._pulses |= _ACK_ALARMS
 
     def clear_volume(self) -> None:
         """CLEAR_VOLUME goes (as an edge) into the next RPDO."""
-        self._pulses |= pp.Command.CLEAR_VOLUME
+        self._pulses |= _CLEAR_VOLUME
 
     def _send_rpdo(self, word: int, setpoint_raw: int) -> None:
-        for bit in (pp.Command.ACK_ALARMS, pp.Command.CLEAR_VOLUME):
+        for bit in _PULSE_BITS:
             if self._pulses & bit and not self._prev_word & bit:
                 word |= bit
                 self._pulses &= ~bit
-        self._rpdo[pp.COMMAND_WORD.index].raw = word
-        self._rpdo[pp.RATE_SETPOINT.index].raw = setpoint_raw
+        rpdo = (self._rpdo_cob_id, self._rpdo_layout.encode(
+            {pp.COMMAND_WORD.index: word, pp.RATE_SETPOINT.index: setpoint_raw}))
         with self._lock:
             heartbeat, self._heartbeat_due = self._heartbeat_due, None
         if heartbeat is None:
-            self._rpdo.transmit()
+            self._send_frames(rpdo)
         else:
-            # One TCP segment for both (one wake-up of the hub and of the rig); the
-            # heartbeat first, as on the wire before: the pump sees it in this window.
-            self._cork(1)
-            try:
-                self._send_heartbeat(heartbeat)
-                self._rpdo.transmit()
-            finally:
-                self._cork(0)
+            # the heartbeat first, as on the wire before: the pump sees it in this window
+            self._send_frames(self._heartbeat_frame(), rpdo)
+            self._heartbeat_sent(heartbeat)
         self._prev_word = word
         self._setpoint_raw = setpoint_raw
         self.stats["rpdo_tx"] += 1
 
-    def _cork(self, on: int) -> None:
-        if self._cork_ok:
-            try:
-                self._sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_CORK, on)
-            except OSError:     # the bus went away: its own send says so
-                self._cork_ok = False
+    def _send_frames(self, *frames: tuple[int, bytes]) -> None:
+        """(can_id, data) frames in order. On socketcand in one send, so one TCP segment
+        (one wake-up of the hub and of the rig; four syscalls fewer than python-can's
+        send per frame between TCP_CORK on and off); elsewhere through canopen."""
+        if self._sock is None:
+            for can_id, data in frames:
+                self.network.send_message(can_id, data)
+            return
+        text = "".join(socketcand_send_text(can_id, data) for can_id, data in frames)
+        with self.network.send_lock:
+            self._sock.sendall(text.encode("ascii"))
+            if self._tcp_quickack:          # as python-can's send with tcp_tune
+                self._sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_QUICKACK, 1)
 
     def _flush_heartbeat(self) -> None:
         with self._lock:
@@ -428,14 +558,20 @@ class CanopenPumpClient:
     # ----- what the pump said -------------------------------------------------------
     @property
     def status(self) -> PumpCanStatus | None:
-        """The latest TPDO values (None before the first TPDO1)."""
+        """The latest TPDO values (None before the first TPDO1); made once per change
+        (the loop and command_rate both ask every cycle)."""
         with self._lock:
-            first = self._tpdo.get(1)
-            if first is None:
-                return None
-            sync, v1 = first
-            v2 = self._tpdo.get(2, (None, {}))[1]
-            v3 = self._tpdo.get(3, (None, {}))[1]
+            if self._status is None:
+                self._status = self._make_status()
+            return self._status
+
+    def _make_status(self) -> PumpCanStatus | None:
+        first = self._tpdo.get(1)
+        if first is None:
+            return None
+        sync, v1 = first
+        v2 = self._tpdo.get(2, (None, {}))[1]
+        v3 = self._tpdo.get(3, (None, {}))[1]
         rate_ml_h = pp.wire_to_rate_ml_h(v1[pp.ACTUAL_RATE.index])
         conc = self.info.concentration_mg_ml if self.info else math.nan
         def scaled(values, entry, convert):
@@ -501,7 +637,7 @@ class CanopenPumpClient:
     def poll(self) -> int:
         """Read and hand on the frames that have arrived, without waiting; how many.
         Nothing is read while another thread reads (it hands them on)."""
-        with self._bus_cond:
+        with self._bus_lock:
             if self._bus_closed or not self._take_turn():
                 return 0
         try:
@@ -515,9 +651,8 @@ class CanopenPumpClient:
         One thread reads at a time; the others wait and look at done() again
         after each batch it handed on (their frames are the same stream)."""
         deadline = time.monotonic() + timeout_s
-        cond = self._bus_cond
         while True:
-            with cond:
+            with self._bus_lock:
                 while True:
                     if done():
                         return True
@@ -526,14 +661,18 @@ class CanopenPumpClient:
                         return False
                     if self._take_turn():
                         break
-                    cond.wait(left)
+                    self._bus_waiters += 1
+                    try:
+                        self._bus_cond.wait(left)
+                    finally:
+                        self._bus_waiters -= 1
             try:
                 self._read_batch(left)
             finally:
                 self._end_turn()
 
     def _take_turn(self) -> bool:
-        """Become the bus's reader (with _bus_cond held); False if another thread is.
+        """Become the bus's reader (with _bus_lock held); False if another thread is.
         The reading thread may come back (a frame's handler that waits for SDO)."""
         me = threading.get_ident()
         if self._reader is None:
@@ -545,65 +684,71 @@ class CanopenPumpClient:
         return False
 
     def _end_turn(self) -> None:
-        with self._bus_cond:
+        with self._bus_lock:
             self._turns -= 1
             if self._turns == 0:
                 self._reader = None
-                self._bus_cond.notify_all()
+                if self._bus_waiters:
+                    self._bus_cond.notify_all()
 
     def _read_batch(self, timeout_s: float) -> int:
-        """The next frame (waiting at most timeout_s), then those already here; handed on."""
-        msg = self._recv(timeout_s)
+        """The frames that have arrived, waiting at most timeout_s for the first; handed
+        on in bus order to the network's subscribers (canopen's Network.notify, as its
+        MessageListener does), at most MAX_FRAMES_PER_BATCH; how many."""
+        frames = self._frames
+        if not frames:
+            self._receive(timeout_s)
         count = 0
-        while msg is not None:
-            for listener in self.network.listeners:   # as can.Notifier does
-                try:
-                    listener(msg)
-                except Exception:   # a subscriber's bug must not stop the reading
-                    log.exception("handling CAN frame 0x%X", msg.arbitration_id)
+        notify = self.network.notify
+        while frames and count < MAX_FRAMES_PER_BATCH:
+            can_id, data, timestamp = frames.popleft()   # first: a handler that reads goes on from here
             count += 1
-            if count >= MAX_FRAMES_PER_BATCH:
-                break
-            msg = self._recv(0.0)
+            try:
+                notify(can_id, data, timestamp)
+            except Exception:   # a subscriber's bug must not stop the reading
+                log.exception("handling CAN frame 0x%X", can_id)
         return count
 
-    def _recv(self, timeout_s: float):
-        """One frame from the bus, or None after timeout_s (or at once when it closed)."""
+    def _receive(self, timeout_s: float) -> None:
+        """Into self._frames: what the bus holds, waiting at most timeout_s for a frame
+        (at once, and then at most DEAD_BUS_WAIT_S per call, when it closed)."""
         bus = self.network.bus
         if bus is None or self._bus_closed:
             self._bus_closed = True
-            return None
-        sock = self._sock
+            return
+        reader = self._socketcand
+        if reader is None:
+            self._receive_python_can(bus, timeout_s)
+            return
+        deadline = time.monotonic() + timeout_s
+        while True:
+            frames = reader.read(timeout_s)
+            if frames is None:
+                if not self._bus_closed:
+                    log.warning("CAN bus closed by the other end (%s)", bus.channel_info)
+                self._bus_closed = True
+                return
+            if frames:
+                self._frames.extend(frames)
+                return
+            timeout_s = deadline - time.monotonic()   # part of a frame came: wait for the rest
+            if timeout_s <= 0:
+                return
+
+    def _receive_python_can(self, bus, timeout_s: float) -> None:
         try:
-            if sock is None:
-                return bus.recv(timeout_s)
-            # python-can's own buffer first, or what the socket holds now (skipped when
-            # the last look found nothing and no one read since: one syscall less)
-            if not self._drained or timeout_s <= 0:
+            msg = bus.recv(timeout_s)
+            while msg is not None:
+                if not (msg.is_error_frame or msg.is_remote_frame):   # as canopen's MessageListener
+                    self._frames.append((msg.arbitration_id, msg.data, msg.timestamp))
+                if len(self._frames) >= MAX_FRAMES_PER_BATCH:
+                    return
                 msg = bus.recv(0.0)
-                self._drained = msg is None
-                if msg is not None or timeout_s <= 0:
-                    return msg
-            # python-can's bus.recv(timeout) spins at EOF (the socket reads as ready,
-            # recv gives b""): wait on the socket here and look for EOF when ready
-            deadline = time.monotonic() + timeout_s
-            while True:
-                left = deadline - time.monotonic()
-                if left <= 0 or not select.select((sock,), (), (), left)[0]:
-                    return None
-                msg = bus.recv(0.0)
-                self._drained = msg is None
-                if msg is not None or self._peer_closed(sock):
-                    return msg
-                # else part of a frame came: wait for the rest
         except (can.CanError, OSError, ValueError) as error:
-            self._drained = False       # python-can may have kept frames parsed before it
             self.stats["bus_errors"] += 1
             if self.stats["bus_errors"] in (1, 100):
                 log.warning("CAN receive failed: %s", error)
-            if sock is None or not self._peer_closed(sock):
-                time.sleep(0.001)   # a failing bus: no busy loop
-            return None
+            time.sleep(0.001)   # a failing bus: no busy loop
 
     def _read_sdo_response(self) -> bytes:
         """canopen's SdoClient.read_response, reading the bus in this thread while it waits."""
@@ -611,21 +756,6 @@ class CanopenPumpClient:
         if not self._run_bus_until(lambda: not sdo.responses.empty(), sdo.RESPONSE_TIMEOUT):
             raise SdoCommunicationError("No SDO response received")
         return self._canopen_read_response()     # there is one: canopen's checks (abort)
-
-    def _peer_closed(self, sock: socket.socket) -> bool:
-        try:
-            data = sock.recv(1, socket.MSG_PEEK | socket.MSG_DONTWAIT)
-        except (BlockingIOError, InterruptedError):
-            return False
-        except (OSError, ValueError):    # reset, or closed here
-            data = b""
-        if data:
-            return False
-        if not self._bus_closed:
-            log.warning("CAN bus closed by the other end (%s)", self.network.bus.channel_info
-                        if self.network.bus is not None else "closed")
-        self._bus_closed = True
-        return True
 
     # ----- frame handlers (in the reading thread; never SDO here) ------------------------
     def _on_sync(self, can_id, data, timestamp) -> None:
@@ -653,17 +783,17 @@ class CanopenPumpClient:
                 self._rebooted = True
         if state == pp.NMT_BOOTUP:
             self.stats["bootups_seen"] += 1
-        self._seen_pump.set()
+        if not self._seen_pump.is_set():   # Event.set takes a lock and notifies: once is enough
+            self._seen_pump.set()
 
-    def _on_tpdo(self, number: int, pdo) -> None:
-        if len(pdo.data) * 8 < pdo.length:
+    def _on_tpdo(self, number: int, layout: _PdoLayout, data) -> None:
+        values = layout.decode(data)
+        if values is None:
             self.stats["tpdo_malformed"] += 1
             return
-        # var.raw is this value, but it formats a debug text on every read (3 TPDOs a SYNC)
-        values = {var.index: var.od.decode_raw(var.data) for var in pdo.map}
         with self._lock:
             self._tpdo[number] = (self._sync_count, values)
-            self._lock.notify_all()
+            self._status = None
 
     def _on_emcy(self, entry) -> None:
         emergency = PumpEmergency(self._sync_count, entry.code, entry.register,
@@ -676,8 +806,14 @@ class CanopenPumpClient:
             except Exception:   # a consumer's bug must not stop the notifier
                 log.exception("on_emergency callback")
 
+    def _heartbeat_frame(self) -> tuple[int, bytes]:
+        return pp.HEARTBEAT_COB_BASE + self.own_node_id, bytes([pp.NMT_OPERATIONAL])
+
     def _send_heartbeat(self, sync: int | None = None) -> None:
-        self.network.send_message(pp.HEARTBEAT_COB_BASE + self.own_node_id, bytes([pp.NMT_OPERATIONAL]))
+        self._send_frames(self._heartbeat_frame())
+        self._heartbeat_sent(sync)
+
+    def _heartbeat_sent(self, sync: int | None) -> None:
         self._last_heartbeat_sent_sync = self._sync_count if sync is None else sync
         self.stats["heartbeats_tx"] += 1
 

@@ -152,7 +152,12 @@ class Decision:
     acknowledge: bool = False          # the loop should acknowledge the pump's alarms now
 
     def record(self) -> dict:
-        return dataclasses.asdict(self)
+        # field by field, not dataclasses.asdict (a deep copy, a tick's largest log
+        # cost): every field is immutable
+        return {name: getattr(self, name) for name in _DECISION_FIELDS}
+
+
+_DECISION_FIELDS = tuple(f.name for f in dataclasses.fields(Decision))
 
 
 def _valid_bis(value) -> bool:
@@ -292,10 +297,11 @@ class Supervisor:
             silence_s = max(0.0, pump.t_s - reference)
             heard = silence_s < s.pump_silent_after_s
         self._update_accepted(last_heard_t_s)
-        for name in sorted(alarms - self._alarms):
-            changes.append(f"alarm_raised:{name}")
-        for name in sorted(self._alarms - alarms):
-            changes.append(f"alarm_cleared:{name}")
+        if alarms != self._alarms:
+            for name in sorted(alarms - self._alarms):
+                changes.append(f"alarm_raised:{name}")
+            for name in sorted(self._alarms - alarms):
+                changes.append(f"alarm_cleared:{name}")
         self._alarms = alarms
         if alarms:
             zero = sorted(alarms & set(s.zero_rate_alarms))

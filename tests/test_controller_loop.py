@@ -660,3 +660,45 @@ def test_log_to_a_file_is_written_at_each_flush(tmp_path):
     log.write("decision", 2.0)
     log.close()                                        # close writes what is left
     assert [json.loads(x)["kind"] for x in path.read_text().splitlines()] == ["sample", "decision"]
+
+
+def test_log_lines_are_the_reference_encoding_of_every_kind_of_value():
+    # ControlLog's fast path (json's C encoder, _jsonable only for objects) must write
+    # exactly what the reference conversion (_jsonable, then json) writes.
+    import enum
+
+    from controller.loop import _ENCODER, _jsonable
+    from controller.supervisor import Decision
+
+    class Colour(enum.Enum):
+        RED = "red"
+
+    class Level(enum.IntEnum):
+        HIGH = 3
+
+    @dataclass(frozen=True)
+    class Inner:
+        x: float
+        tags: frozenset
+
+    values = [None, True, 0, -7, 2 ** 70, 1.5, 0.1 + 0.2, 1797611736.953894, -0.0, "é\n\"x\"", (),
+              [1, (2, 3)], {"a": 1, 2: "b", 2.5: "c", (1, 2): "d"}, {"nested": {"deeper": [1.25]}},
+              frozenset({"b", "a"}), {3, 1, 2}, set(), Colour.RED, Level.HIGH,
+              pp.Alarm.OCCLUSION | pp.Alarm.EMPTY, pp.Command(0), Inner(2.5, frozenset({"z", "y"})),
+              [Inner(1.0, frozenset())], {"inner": Inner(0.5, frozenset())},
+              Decision(1.0, "feed", 2.0, "why", None, ("hold",), ("x",), ("occlusion",), False, True),
+              BisSample(1.0, 50.0, 90.0), object, CycleResult]
+    non_finite = [math.nan, math.inf, -math.inf, [1.0, math.nan], Inner(math.inf, frozenset())]
+    out = io.StringIO()
+    log = ControlLog(out, wall_clock=lambda: 1797611736.9538941)
+    for i, value in enumerate(values + non_finite):
+        log.write("test", float(i), value=value, again=value)
+    log.flush()
+    lines = out.getvalue().splitlines()
+    assert len(lines) == len(values + non_finite)
+    for i, (line, value) in enumerate(zip(lines, values + non_finite)):
+        reference = {"kind": "test", "t_s": float(i), "wall_s": 1797611736.953894,
+                     "value": value, "again": value}
+        assert line == _ENCODER.encode(_jsonable(reference)), (value, line)
+    assert json.loads(lines[values.index(frozenset({"b", "a"}))])["value"] == ["a", "b"]
+    assert json.loads(lines[len(values)])["value"] == "nan"

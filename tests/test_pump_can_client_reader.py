@@ -268,3 +268,33 @@ def test_heartbeat_and_rpdo_leave_in_one_tcp_segment(hub, make_rig):
     assert len(with_rpdo) >= 10
     for chunk in with_rpdo:                           # each read that has the RPDO has the heartbeat
         assert heartbeat in chunk and chunk.index(heartbeat) < chunk.index(rpdo)
+
+
+# ---------------------------------------------------------------- the socketcand text, both ways
+
+def test_socketcand_frames_are_read_as_python_can_reads_them():
+    from controller.pump_can_client import _SocketcandReader
+    ours, theirs = socket.socketpair()
+    try:
+        reader = _SocketcandReader(ours, quickack=False)
+        theirs.sendall(b"< frame 080 1.500000  >< frame 190 2.25 0A0B >junk< frame 12345678 3.0 FF >"
+                       b"< error 20000004 4.0  >< ok >< frame 7")
+        assert reader.read(1.0) == [(0x080, bytearray(), 1.5), (0x190, bytearray(b"\x0a\x0b"), 2.25),
+                                    (0x12345678, bytearray(b"\xff"), 3.0)]   # no error frame, no "< ok >"
+        assert reader.read(0.0) == []                      # nothing more: no wait
+        theirs.sendall(b"10 5.0 05 >")                     # the rest of the cut frame
+        assert reader.read(1.0) == [(0x710, bytearray(b"\x05"), 5.0)]
+        theirs.close()
+        assert reader.read(1.0) is None                    # EOF
+    finally:
+        ours.close()
+
+
+def test_frames_are_sent_in_python_can_s_text():
+    from can.interfaces.socketcand.socketcand import convert_can_message_to_ascii_message
+
+    from controller.pump_can_client import socketcand_send_text
+    for can_id, data in ((0x210, bytes([1, 0, 0xB8, 0x0B, 0, 0])), (0x705, b"\x05"), (0x080, b""),
+                         (0x1ABCDEF0, b"\xff\x00")):
+        msg = can.Message(arbitration_id=can_id, data=data, is_extended_id=can_id > 0x7FF)  # canopen's
+        assert socketcand_send_text(can_id, data) == convert_can_message_to_ascii_message(msg)
