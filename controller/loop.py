@@ -426,6 +426,11 @@ class _AsenaPump:
         self.last_heard_t_s, self.last_heard_wall_s = t_s, wall_s
         return result, {"ok": True}
 
+    def begin_cycle(self, t_s: float) -> None:
+        """The cycle at bus time t_s is coming: its first command goes out now (a failure
+        shows in cycle())."""
+        self.client.begin_cycle(t_s)
+
     def cycle(self, t_s: float, rate_mg_min: float, wall_s: float) -> dict:
         # the bus time: the driver sends REMOTE_CTRL only when due by the pump's watchdog
         # (protocol/spec/asena.md, "Keep-alive rule")
@@ -614,7 +619,7 @@ class ControlLoop:
         t_s = float(sync)
         self._last_sync_s = self._mono()
         samples = self._read_bis(0.0)
-        proposed, _ = self._feed(samples, t_s)
+        proposed, _ = self._feed(self._timed(samples, t_s), t_s)
         observation, records = self.pump.observation(t_s)
         for kind, fields in records:
             self.log.write(kind, t_s, **fields)
@@ -637,7 +642,10 @@ class ControlLoop:
         now = self._mono()
         if samples:
             self._last_sample_s = now
-            proposed, t_s = self._feed(samples, None)
+            timed = self._timed(samples, None)
+            # the pump answers the cycle's first command while the rate is worked out
+            self.pump.begin_cycle(timed[-1][3])
+            proposed, t_s = self._feed(timed, None)
             self._bus_anchor = (t_s, now)
             decision = self.supervisor.decide(t_s, proposed, self.pump.observation(t_s)[0])
             self._log_decision(decision)
@@ -694,19 +702,25 @@ class ControlLoop:
                 self.log.write("port_lost", t_s, device="pump", error=record.get("error"))
 
     # -- shared steps ------------------------------------------------------------------------
-    def _feed(self, samples: list[BisSample], arrival_t_s: float | None) -> tuple[float | None, float]:
-        """Check every sample, feed the valid ones; (the newest output or None, bus time)."""
-        proposed = None
-        t_s = arrival_t_s
+    def _timed(self, samples: list[BisSample], arrival_t_s: float | None) -> list[tuple]:
+        """Each sample with its monotonic time, whether its source's clock went back, and
+        the bus time it is checked at (known before the work: a cycle can begin early)."""
+        timed = []
         for sample in samples:
             sample_t_s, went_back = self.clock.map(sample.t_s)
+            # the supervisor's time never goes back behind an estimated decision
+            t_s = arrival_t_s if arrival_t_s is not None else max(sample_t_s, self._estimated_t_s or sample_t_s)
+            timed.append((sample, sample_t_s, went_back, t_s))
+        return timed
+
+    def _feed(self, timed: list[tuple], arrival_t_s: float | None) -> tuple[float | None, float]:
+        """Check every sample (from _timed), feed the valid ones; (the newest output or None, bus time)."""
+        proposed = None
+        t_s = arrival_t_s
+        for sample, sample_t_s, went_back, t_s in timed:
             if went_back:
                 self.log.write("bis_clock_reset", arrival_t_s if arrival_t_s is not None else sample_t_s,
                                sample_t_s=sample.t_s, continued_at_s=sample_t_s)
-            if arrival_t_s is not None:
-                t_s = arrival_t_s
-            else:   # the supervisor's time never goes back behind an estimated decision
-                t_s = max(sample_t_s, self._estimated_t_s or sample_t_s)
             check = self.supervisor.check_sample(sample, t_s)
             self.counters["samples"] += 1
             self.log.write("sample", t_s, sample_t_s=sample_t_s, sample=sample, fed=check.fed,

@@ -447,6 +447,7 @@ class FakeAsena:
         self.port_closed = False     # the client dropped its port: only reopen() helps
         self.alarm_code = a.AsenaAlarm.NONE
         self.closed = False
+        self.calls: list[tuple[str, float | None]] = []   # begin_cycle and cycle, with their bus times
 
     def connect(self):
         if self.silent:
@@ -462,7 +463,12 @@ class FakeAsena:
             self.clock.sleep(0.5)
             raise PumpTimeout(name, 0.5, 1)
 
+    def begin_cycle(self, t_s=None):
+        self.calls.append(("begin_cycle", t_s))
+        return True
+
     def cycle(self, rate_mg_min, t_s=None):
+        self.calls.append(("cycle", t_s))
         self._check("REMOTE_CTRL")
         self.cycles.append(rate_mg_min)
         alarm = self.alarm_code != a.AsenaAlarm.NONE
@@ -544,6 +550,14 @@ def test_serial_one_cycle_per_sample_and_one_for_a_late_batch():
     assert pump.cycles == [20.0, 21.0, 23.0, 24.0]
     assert [t for _, t in alg.calls] == [0.0, 1.0, 2.0, 3.0, 4.0]     # every sample fed, in order
     assert [r["t_s"] for r in records if r["kind"] == "command"] == [0.0, 1.0, 3.0, 4.0]
+    # each cycle is begun, at the bus time it then runs at, before the rate is worked out
+    assert pump.calls == [(name, t) for t in (0.0, 1.0, 3.0, 4.0) for name in ("begin_cycle", "cycle")]
+
+
+def test_serial_cycle_begins_at_the_bus_time_of_a_restarted_clock():
+    batches = [[sample(100.0)], [sample(0.0), sample(1.0)]]     # the monitor restarted its count
+    _, _, pump, _, _ = run_serial(batches)
+    assert pump.calls == [("begin_cycle", 100.0), ("cycle", 100.0), ("begin_cycle", 102.0), ("cycle", 102.0)]
 
 
 def test_serial_sensor_off_and_sqi_low_are_not_fed():
