@@ -135,6 +135,8 @@ class AsenaPumpClient(Protocol):
 
     def connect(self): ...
 
+    def begin_cycle(self, t_s: float | None = None) -> bool: ...  # the cycle's first command, sent ahead
+
     def cycle(self, rate_mg_min: float, t_s: float | None = None): ...  # CycleResult; PumpTimeout / PumpPortLost
 
     def keep_alive(self, t_s: float | None = None): ...   # REMOTE_CTRL when due by bus time t_s
