@@ -186,31 +186,26 @@ def test_a_cycle_on_a_line_that_answers_nothing_still_feeds_the_watchdog(make_pu
     client.close(release=False)
 
 
-def test_a_cycle_puts_its_frames_in_the_specs_order(make_pump):
+@pytest.mark.parametrize("begun_early", [False, True])
+def test_a_cycle_puts_its_frames_in_the_specs_order(make_pump, begun_early):
+    """The same frames in the same order whether or not begin_cycle() sent the first one."""
     pump = make_pump(10.0)
     client = AsenaPumpClient(pump.path)
     client.connect()
     before = len(pump.commands())
-    assert run_cycles(pump, client, [1.0, 1.5, 2.0]) == [True, False, True]
+    kept = []
+    for t_s in (1.0, 1.5, 2.0):
+        pump.advance_to(t_s)
+        if begun_early:
+            assert client.begin_cycle(t_s)
+            assert not client.begin_cycle(t_s)      # one command on the wire at a time
+        result = client.cycle(20.0, t_s=t_s)
+        assert result.ok
+        kept.append(result.kept_alive)
+    assert kept == [True, False, True]
     assert pump.commands()[before:] == ["REMOTE_CTRL", "INF", "INF_START", "INF_RATE", "INF", "INF_RATE",
                                         "REMOTE_CTRL", "INF", "INF_RATE"]
     assert client.last_status.running and client.stale_replies == 0
-    client.close()
-
-
-def test_a_cycle_begun_early_puts_the_same_frames_in_the_same_order(make_pump):
-    pump = make_pump(10.0)
-    client = AsenaPumpClient(pump.path)
-    client.connect()
-    before = len(pump.commands())
-    for t_s in (1.0, 1.5, 2.0):
-        pump.advance_to(t_s)
-        assert client.begin_cycle(t_s)
-        assert not client.begin_cycle(t_s)          # one command on the wire at a time
-        assert client.cycle(20.0, t_s=t_s).ok
-    assert pump.commands()[before:] == ["REMOTE_CTRL", "INF", "INF_START", "INF_RATE", "INF", "INF_RATE",
-                                        "REMOTE_CTRL", "INF", "INF_RATE"]
-    assert client.stale_replies == 0
     client.close()
 
 
