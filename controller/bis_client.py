@@ -4,8 +4,13 @@
     bis = BisClient("/tmp/hil-rig/bis", mode="binary")   # or mode="ascii"
     bis.connect()                          # open, ask for the processed variables
     samples = bis.read_samples(0)          # what is there now, never blocks
-    samples = bis.read_samples(2.0)        # waits up to 2 s for at least one
+    samples = bis.read_samples(2.0)        # waits up to 2 s (of its clock) for at least one
     bis.close()
+
+Time is the clock's (protocol/clock.py; a WallClock unless one is given): the
+port is watched by it (channel "bis"), so while any driver of the process
+waits, what the monitor sends is read and decoded here and waits in a queue
+for read_samples.
 
 Start request (`connect`): binary sends SEND_PROCESSED_VARS (plain, no
 spectra) and, with `revision_info=True`, SEND_REVISION_INFO (the reply lands
@@ -51,7 +56,6 @@ attempt), and re-sends the start request. Never imports emulators/.
 from __future__ import annotations
 
 import math
-import select
 import time
 from dataclasses import dataclass
 
@@ -62,6 +66,7 @@ from controller.bis_sample import BisSample
 from protocol import bis_ascii as ba
 from protocol import bis_binary as bb
 from protocol import bis_flags as flags
+from protocol.clock import WallClock
 from protocol.common import DecoderStats
 from protocol.links import BIS_ASCII_BAUD, BIS_BINARY_BAUD, LinkError, open_serial
 
@@ -69,7 +74,6 @@ MODES = ("binary", "ascii")
 CHANNELS = ("ch1", "ch2", "ch12")
 REOPEN_WAIT_S = 5.0          # how long reopen() keeps trying by default
 RETRY_EVERY_S = 0.05         # reopen(): one attempt to open the path this often
-POLL_SLICE_S = 0.01          # waiting on a port without a file descriptor (pyserial URLs)
 MAX_READ_PER_CALL = 65536    # bytes drained per read_samples pass (bounds one call's work)
 SEQ_MODULO = 65536
 
@@ -95,7 +99,7 @@ class BisClientCounters:
 
 class BisClient:
     def __init__(self, port: str, mode: str = "binary", baudrate: int | None = None,
-                 channel: str = "ch12"):
+                 channel: str = "ch12", clock=None):
         if mode not in MODES:
             raise ValueError(f"BIS client mode must be one of {', '.join(MODES)}, got {mode!r}")
         if channel not in CHANNELS:
@@ -113,6 +117,9 @@ class BisClient:
         self.revision_info: bb.RevisionInfo | None = None   # binary, after connect(revision_info=True)
         self.version: ba.VersionLine | None = None          # ASCII, if a VERSION record came
         self.software_version: str | None = None            # ASCII, from S_HDR3
+        self.clock = clock if clock is not None else WallClock()
+        self._counts = self.clock.channel("bis")
+        self._queue: list[BisSample] = []                   # decoded, not yet read_samples'd
         self._ser = None
         self._port = None                                   # controller.serial_port over _ser
         self._fd: int | None = None
@@ -141,15 +148,13 @@ class BisClient:
         if self._ser is not None:
             return
         try:
-            # timeout 0: every read returns at once; waiting is done with select
+            # timeout 0: every read returns at once; waiting is the clock's
             self._ser = open_serial(self.port, self.baudrate, timeout_s=0)
         except LinkError as error:
             raise BisPortLost(self.port, str(error)) from error
-        try:
-            self._fd = self._ser.fileno()
-        except (AttributeError, OSError, ValueError):
-            self._fd = None      # a pyserial URL without a descriptor (loop://)
-        self._port = serial_port.wrap(self._ser)
+        self._fd = serial_port.fileno(self._ser)     # None: a pyserial URL without one (loop://)
+        self._port = serial_port.wrap(self._ser, self._counts)
+        self.clock.watch(self._counts, self._fd, self._take)
 
     def connect(self, revision_info: bool = False) -> None:
         """Open the port if needed and send the start request (see the module docstring)."""
@@ -179,7 +184,7 @@ class BisClient:
         self._drop_port()
         self._pending_loss = None
         self._decoder.finish()   # a frame cut short by the restart is counted, not glued on
-        deadline = time.monotonic() + wait_s
+        deadline = self.clock.now() + wait_s
         while True:
             try:
                 self.connect()
@@ -187,10 +192,10 @@ class BisClient:
                 return
             except BisPortLost:
                 self._drop_port()
-                left = deadline - time.monotonic()
-                if left <= 0:
+                now = self.clock.now()
+                if now >= deadline:
                     raise
-                time.sleep(min(RETRY_EVERY_S, left))
+                self.clock.wait(min(now + RETRY_EVERY_S, deadline))
 
     def close(self, stop_output: bool = True) -> None:
         """Ask the monitor to stop its output (best effort), close the port; idempotent."""
@@ -198,13 +203,14 @@ class BisClient:
             stop = (self._request(bb.HostRequest.stop_processed_vars()) if self.mode == "binary"
                     else ba.encode_command(ba.Command.STOP_ALL))
             try:
-                self._ser.write(stop)
+                self._port.write(stop, time.monotonic() + 0.1)
             except (serial.SerialException, OSError):
                 pass
         self._drop_port()
 
     def _drop_port(self) -> None:
         if self._ser is not None:
+            self.clock.unwatch(self._counts)
             try:
                 self._ser.close()
             except (serial.SerialException, OSError):
@@ -221,7 +227,8 @@ class BisClient:
         if self._ser is None:
             raise BisPortLost(self.port, "not open (connect() or reopen())")
         try:
-            self._ser.write(data)
+            if not self._port.write(data, time.monotonic() + 1.0):
+                raise OSError("the port did not take the request within 1 s")
         except (serial.SerialException, OSError) as error:
             self._drop_port()
             raise BisPortLost(self.port, f"write failed: {error} (monitor restarted? reopen())") from error
@@ -229,56 +236,47 @@ class BisClient:
     # -- samples ------------------------------------------------------------------------
     def read_samples(self, timeout_s: float = 0.0) -> list[BisSample]:
         """The samples that arrived. timeout_s 0: at once, with what is there; otherwise
-        wait up to timeout_s (wall clock) for at least one, never longer."""
+        wait up to timeout_s (of the clock) for at least one, never longer."""
         if not (isinstance(timeout_s, (int, float)) and math.isfinite(timeout_s) and timeout_s >= 0):
             raise ValueError(f"read_samples timeout_s must be a number of seconds >= 0, got {timeout_s!r}")
-        if self._pending_loss is not None:
+        if self._pending_loss is not None and not self._queue:
             loss, self._pending_loss = self._pending_loss, None
             raise loss
-        if self._ser is None:
+        if self._ser is None and not self._queue:
             raise BisPortLost(self.port, "not open (connect() or reopen())")
-        deadline = time.monotonic() + timeout_s
-        samples = self._take()
-        while not samples and self._pending_loss is None:
-            left = deadline - time.monotonic()
-            if left <= 0:
-                break
-            self._wait(left)
-            samples = self._take()
+        if self._ser is not None:
+            self._take()
+        if not self._queue and timeout_s > 0:
+            deadline = self.clock.now() + timeout_s
+            while not self._queue and self._pending_loss is None and self._ser is not None:
+                if not self.clock.wait(deadline) and self.clock.now() >= deadline:
+                    break
+        samples, self._queue = self._queue, []
         if self._pending_loss is not None and not samples:
             loss, self._pending_loss = self._pending_loss, None
             raise loss
         return samples   # a loss after some samples is raised by the next call
 
-    def _wait(self, left_s: float) -> None:
-        if self._fd is not None:
-            try:
-                select.select([self._fd], [], [], left_s)
-            except (OSError, ValueError):
-                pass     # the next read reports the failure
-        else:
-            time.sleep(min(POLL_SLICE_S, left_s))
-
-    def _take(self) -> list[BisSample]:
-        """Drain what the port holds (without blocking) and decode it."""
-        samples: list[BisSample] = []
+    def _take(self) -> bool:
+        """Drain what the port holds (without blocking), decode it into the queue; whether
+        any byte came (the clock's drain for this port)."""
         total = 0
-        while total < MAX_READ_PER_CALL:
+        while total < MAX_READ_PER_CALL and self._port is not None:
             try:
                 data = self._port.read(None)      # what is there, without waiting
             except (serial.SerialException, OSError) as error:
                 self._drop_port()
                 self._pending_loss = BisPortLost(
                     self.port, f"read failed: {error} (monitor restarted? reopen())")
-                break
+                return True
             if not data:
                 break
             total += len(data)
             for message in self._decoder.feed(data):
                 sample = self._sample_of(message)
                 if sample is not None:
-                    samples.append(sample)
-        return samples
+                    self._queue.append(sample)
+        return total > 0
 
     def _sample_of(self, message) -> BisSample | None:
         if isinstance(message, bb.DataPacket) and isinstance(message.message, bb.ProcessedVars):

@@ -4,47 +4,46 @@
     loop.install_signal_handlers()
     reason = loop.run()            # until SIGINT/SIGTERM, or the rig has gone
 
-One cycle (controller/README.md, "Loop"; ../notes on the rig's tick):
-- CAN pump: every SYNC is a tick, t_s = the SYNC count (1 s each). The BIS
-  port is drained without blocking (the rig writes the sample before SYNC),
-  every sample is checked by the supervisor and the valid ones go to the
-  algorithm, the supervisor decides, `command_rate` is called exactly once
-  (the rig's window waits for that RPDO every tick). The client sends its
-  heartbeat on SYNC.
-- Asena pump: every wake-up with new BIS samples is a cycle, t_s = the newest
-  sample's time (made monotonic by SampleClock), `cycle(rate)` is called
-  exactly once (its terminal INF_RATE/INF_STOP closes the rig's window, which
-  waits only on ticks where a sample went out). Several samples queued (the
-  loop was late) are all checked and fed, but make one cycle. With no
-  sample for `keepalive_every_s` of estimated bus time (no bus time exists
-  then: see SampleClock and `_estimated_bus_time`) the supervisor decides at
-  the estimated time (hold, fallback) and the pump gets a keep-alive, or a
-  cycle when the rate must change.
-- Lost ports: a BIS port that fails is reopened every `reopen_every_s` (wall
-  clock, one attempt each; the supervisor meanwhile sees no samples, in bus
-  time); a pump is re-initialised through its driver, at most every
-  `reopen_every_s`: CAN when it rebooted (boot-up seen: `pump_rebooted`; a
-  silent CAN pump is not re-initialised blind, each SDO attempt would block
-  the SYNC loop), Asena when its port failed (before the next cycle), its
-  remote control was refused, or the supervisor finds it silent. All of it is
-  logged.
-- The end: SIGINT/SIGTERM (`stop()`), the endpoints file removed (the rig
-  closed), or no sign of the rig for `rig_gone_after_s` of wall clock (CAN:
-  no SYNC; Asena: no BIS sample and no pump reply). The log ends with a
-  `controller_end` record; the drivers are closed (the Asena one hands
-  remote control back; the infusion is not stopped by the controller: the
-  pump's own host-loss setting decides, as at a bedside).
+Time is the clock's (protocol/clock.py), the same object the drivers use:
+"now" and "wait for input until t". The loop never knows whether it runs in
+lockstep, beside a realtime rig or in front of real devices, and never takes
+time from traffic. Each pass waits until the earliest of its timers (or
+input), then:
+- a control cycle when its trigger came: CAN, a SYNC (the PDO trigger, from
+  whichever node produces it); Asena, a new BIS sample. Every sample that came
+  is checked by the supervisor and the valid ones go to the algorithm, the
+  supervisor decides at clock time now, and the rate goes out once (CAN:
+  RPDO, with our heartbeat when due; Asena: `cycle(rate)`, its keep-alive first
+  when due). Several samples queued (the loop was late) are all fed, one cycle.
+- no trigger for `period_s + sample_overdue_s` since the last cycle (BIS lost,
+  no SYNC): a cycle on the timer, then every `period_s`: the supervisor decides
+  with no sample (hold, fallback) and a changed rate goes out; an unchanged
+  one is left to the timers below.
+- between cycles, the drivers' own timers: the Asena keep-alive every second
+  (`next_keepalive_s`), our CAN heartbeat (`next_heartbeat_s`).
+- Lost ports: a BIS port that fails is reopened every `reopen_every_s` (one
+  attempt each; the supervisor meanwhile sees no samples); a pump is
+  re-initialised through its driver, at most every `reopen_every_s`: CAN when
+  it rebooted (boot-up seen: `pump_rebooted`; a silent CAN pump is not
+  re-initialised blind), Asena when its port failed (before the next cycle),
+  its remote control was refused, or the supervisor finds it silent. All of
+  it is logged.
+- The end: SIGINT/SIGTERM (`stop()`), the clock channel closed or the
+  endpoints file removed (the rig closed), or nothing heard from any device
+  for `rig_gone_after_s` of the clock. The log ends with a `controller_end`
+  record; the drivers are closed (the Asena one hands remote control back; the
+  infusion is not stopped by the controller: the pump's own host-loss setting
+  decides, as at a bedside).
 
 The log (ControlLog): one JSON object per line, written after each cycle, with
-`kind`, bus time `t_s` (null where there is none) and `wall_s` (time.time(),
+`kind`, clock time `t_s` (null where there is none) and `wall_s` (time.time(),
 for latency studies). Kinds: controller_start, bis_connected, pump_connected,
 sample, algorithm, decision, event (each change a decision reports),
 pump_status, emcy, command, keep_alive, acknowledge, reinitialise, port_lost,
 reconnect, bis_clock_reset, error, controller_end.
 
-Wall clock: only for I/O timeouts, reopen pacing and the rig-gone limit;
-decisions use bus time, except the Asena pump with no BIS frames, where bus
-time is estimated from the wall clock (see `_estimated_bus_time`).
+Wall clock: only for `wall_s` in the log and the pace of looking for the
+endpoints file; every timer of the loop and the drivers is on the clock.
 """
 from __future__ import annotations
 
@@ -67,6 +66,7 @@ from controller.bis_sample import BisSample
 from controller.supervisor import Decision, PumpObservation, Supervisor
 from protocol import pump_profile as pp
 from protocol.asena import AsenaAlarm, ErrorCode
+from protocol.clock import ClockLost, WallClock
 from protocol.links import LinkError
 
 # Errors of a port or bus that went away (serial.SerialException is an OSError).
@@ -105,7 +105,14 @@ class CanPumpClient(Protocol):
 
     def connect(self): ...
 
-    def wait_sync(self, timeout_s: float) -> int | None: ...
+    def take_sync(self) -> bool: ...          # a SYNC came since the last call
+
+    def begin_cycle(self, t_s: float) -> None: ...   # a due heartbeat goes with the RPDO
+
+    def send_heartbeat_if_due(self, t_s: float) -> bool: ...
+
+    @property
+    def next_heartbeat_s(self) -> float: ...
 
     @property
     def bus_closed(self) -> bool: ...         # the bus's other end closed (the rig has gone)
@@ -118,7 +125,7 @@ class CanPumpClient(Protocol):
     def emergencies(self) -> list: ...        # PumpEmergency(sync, code, error_register, alarm_flags)
 
     @property
-    def last_pump_heartbeat_sync(self) -> int | None: ...
+    def last_pump_heartbeat_t_s(self) -> float | None: ...
 
     @property
     def pump_rebooted(self) -> bool: ...
@@ -139,7 +146,10 @@ class AsenaPumpClient(Protocol):
 
     def cycle(self, rate_mg_min: float, t_s: float | None = None): ...  # CycleResult; PumpTimeout / PumpPortLost
 
-    def keep_alive(self, t_s: float | None = None): ...   # REMOTE_CTRL when due by bus time t_s
+    def keep_alive(self, t_s: float | None = None): ...   # REMOTE_CTRL (its own timer: next_keepalive_s)
+
+    @property
+    def next_keepalive_s(self) -> float: ...
 
     def alarm(self): ...                      # AlarmReply
 
@@ -154,13 +164,11 @@ class AsenaPumpClient(Protocol):
 
 @dataclass(frozen=True)
 class LoopSettings:
-    sync_timeout_s: float = 1.0        # wall: one wait for a SYNC (then the rig checks run)
-    sample_timeout_s: float = 1.0      # wall, divided by the rig's speed: one wait on the BIS port (Asena)
-    keepalive_every_s: float = 2.0     # bus s (estimated): Asena keep-alive when samples stop (> the 1 s
-                                       # sample period, so jitter is no gap; < a real GH's 4 s watchdog)
-    reopen_every_s: float = 1.0        # wall: retry a lost port / re-initialise a pump this often
-    reopen_wait_s: float = 0.2         # wall: how long one Asena reopen may wait for the port
-    rig_gone_after_s: float = 30.0     # wall: no SYNC (CAN) / no sample and no pump reply (Asena): end
+    period_s: float = 1.0              # clock s: the control period (the BIS sample period, Ts)
+    sample_overdue_s: float = 0.5      # clock s: no trigger for period_s + this: a cycle on the timer
+    reopen_every_s: float = 1.0        # clock s: retry a lost port / re-initialise a pump this often
+    reopen_wait_s: float = 0.2         # clock s: how long one Asena reopen may wait for the port
+    rig_gone_after_s: float = 30.0     # clock s: nothing heard from any device: end
     check_rig_every_s: float = 1.0     # wall: look for the endpoints file this often
 
     def __post_init__(self):
@@ -370,8 +378,7 @@ class _CanPump:
             emcy_alarms |= can_alarm_names(emergency.alarm_flags)
             alarm = _EMCY_ALARMS.get(emergency.code)
             emcy_alarms.add(alarm.name.lower() if alarm is not None else f"emcy_0x{emergency.code:04X}")
-        last = self.client.last_pump_heartbeat_sync
-        observation = PumpObservation(t_s, None if last is None else float(last), alarms,
+        observation = PumpObservation(t_s, self.client.last_pump_heartbeat_t_s, alarms,
                                       frozenset(emcy_alarms), tuple(codes))
         return observation, records
 
@@ -493,11 +500,11 @@ class _AsenaPump:
 
 def pump_kind_of(client) -> str:
     """"can" or "serial", from the driver's methods."""
-    if hasattr(client, "wait_sync") and hasattr(client, "command_rate"):
+    if hasattr(client, "take_sync") and hasattr(client, "command_rate"):
         return "can"
     if hasattr(client, "cycle"):
         return "serial"
-    raise ValueError(f"{type(client).__name__} is neither a CAN pump client (wait_sync, command_rate) "
+    raise ValueError(f"{type(client).__name__} is neither a CAN pump client (take_sync, command_rate) "
                      "nor an Asena one (cycle)")
 
 
@@ -506,42 +513,40 @@ def pump_kind_of(client) -> str:
 class ControlLoop:
     def __init__(self, bis_client: BisClient, pump_client, algorithm, supervisor: Supervisor,
                  log: ControlLog, *, settings: LoopSettings | None = None,
-                 endpoints_path: str | os.PathLike | None = None, speed: float = 1.0,
-                 max_cycles: int | None = None, monotonic=time.monotonic, sleep=time.sleep):
+                 endpoints_path: str | os.PathLike | None = None, clock=None,
+                 max_cycles: int | None = None, wall_monotonic=time.monotonic):
         self.bis = bis_client
         self.algorithm = algorithm
         self.supervisor = supervisor
         self.log = log
         self.settings = settings or LoopSettings()
-        if not (isinstance(speed, (int, float)) and math.isfinite(speed) and speed > 0):
-            raise ValueError(f"speed must be a number > 0, got {speed!r}")
-        self.speed = float(speed)
+        # one clock for the loop and both drivers (they were given it; a WallClock else)
+        self.clock = clock if clock is not None else getattr(bis_client, "clock", None) or WallClock()
         self.endpoints_path = endpoints_path
         self.max_cycles = max_cycles
-        self._mono = monotonic
-        self._sleep = sleep
+        self._wall = wall_monotonic
         kind = pump_kind_of(pump_client)
         self.pump = _CanPump(pump_client) if kind == "can" else _AsenaPump(pump_client,
                                                                            self.settings.reopen_wait_s)
         self.pump_kind = kind
-        self.clock = SampleClock()
+        self.sample_clock = SampleClock()
         self.cycles = 0
-        self.t_s: float | None = None              # bus time of the last decision
+        self.t_s: float | None = None              # clock time of the last decision
         self.counters = {"samples": 0, "fed": 0, "commands": 0, "command_failures": 0,
-                         "keep_alives": 0, "bis_port_lost": 0, "reconnects": 0, "reinitialisations": 0}
+                         "keep_alives": 0, "heartbeats": 0, "timer_cycles": 0, "bis_port_lost": 0,
+                         "reconnects": 0, "reinitialisations": 0}
         self._stop_reason: str | None = None
         self._last_rate: float | None = None       # last rate commanded
+        self._samples: list[BisSample] = []        # read, waiting for the cycle (CAN: its SYNC)
         self._bis_lost = False
         self._bis_failures = 0
         self._bis_next_try_s = 0.0
-        self._reinit_next_try_s = 0.0
-        self._start_s = 0.0
-        self._last_sync_s = 0.0                    # wall (monotonic) of the last SYNC
-        self._last_sample_s = 0.0                  # wall (monotonic) of the last BIS sample
-        self._bus_anchor: tuple[float, float] | None = None   # (bus t_s, wall) of the last sample
-        self._last_pump_t_s: float | None = None   # bus time of the last pump exchange (Asena)
-        self._estimated_t_s: float | None = None   # the last decision at an estimated time (Asena)
-        self._next_rig_check_s = 0.0
+        self._reinit_next_try_s = -math.inf
+        self._next_cycle_s = math.inf              # a cycle on the timer (no trigger came)
+        self._keepalive_retry_s = -math.inf        # Asena: a failed keep-alive is tried again then
+        self._last_heard_s = 0.0                   # clock time anything came from a device
+        self._heard_counts = 0
+        self._next_rig_check_wall = 0.0
 
     # -- control ---------------------------------------------------------------------
     def stop(self, reason: str = "stop requested") -> None:
@@ -557,31 +562,28 @@ class ControlLoop:
     def run(self) -> str:
         """Connect both devices, run until stopped; returns why it ended."""
         alg = self.algorithm
-        self.log.write("controller_start", None, algorithm=alg.name, target_bis=alg.target_bis,
+        clock = self.clock
+        self.log.write("controller_start", clock.now(), algorithm=alg.name, target_bis=alg.target_bis,
                        seed=alg.seed, algorithm_settings=getattr(alg, "settings", None),
                        supervisor=self.supervisor.settings, loop=self.settings, pump=self.pump_kind,
-                       speed=self.speed)
-        now = self._mono()
-        self._start_s = self._last_sync_s = self._last_sample_s = now
+                       clock=clock.mode, speed=clock.speed)
         try:
             self.bis.connect()
-            self.log.write("bis_connected", None)
+            self.log.write("bis_connected", clock.now())
             info = self.pump.connect()
-            self.log.write("pump_connected", None, info=info)
+            self.log.write("pump_connected", clock.now(), info=info)
             self.log.flush()                 # the session waits for pump_connected
-            if self.pump_kind == "serial":
-                self.pump.last_heard_wall_s = self._mono()
-            now = self._mono()
-            self._start_s = self._last_sync_s = self._last_sample_s = now
+            now = clock.now()
+            self._last_heard_s = now
+            self._next_cycle_s = now + self.settings.period_s + self.settings.sample_overdue_s
             while self._stop_reason is None:
-                if self.pump_kind == "can":
-                    self._can_cycle()
-                else:
-                    self._serial_cycle()
+                self._pass()
                 self._check_rig()
-                self.log.flush()             # the cycle's command is out: now the records
+                self.log.flush()             # the pass's commands are out: now the records
                 if self.max_cycles is not None and self.cycles >= self.max_cycles:
                     self.stop("max_cycles")
+        except ClockLost as error:
+            self.stop(f"rig gone: {error}")
         except BaseException as error:
             self.stop(f"error: {error!r}")
             self.log.write("error", None, error=repr(error), traceback=traceback.format_exc())
@@ -591,7 +593,7 @@ class ControlLoop:
         return self._stop_reason
 
     def _finish(self) -> None:
-        self.log.write("controller_end", self._current_t_s(), reason=self._stop_reason, cycles=self.cycles,
+        self.log.write("controller_end", self.t_s, reason=self._stop_reason, cycles=self.cycles,
                        counters=self.counters, decisions=self.supervisor.counts,
                        samples_rejected=self.supervisor.rejected)
         self.log.flush()
@@ -602,98 +604,112 @@ class ControlLoop:
                 self.log.write("error", None, device=name, error=f"closing: {error!r}")
         self.log.flush()
 
-    def _current_t_s(self) -> float | None:
-        return self.t_s
+    # -- one pass: wait, then what is due ------------------------------------------------
+    def _wake_s(self) -> float:
+        """The earliest timer: a cycle on the timer, the pump driver's keep-alive or
+        heartbeat, a port to retry."""
+        wake = self._next_cycle_s
+        if self.pump_kind == "can":
+            wake = min(wake, self.pump.client.next_heartbeat_s)
+        elif self._last_rate is not None or self.cycles:
+            wake = min(wake, max(self.pump.client.next_keepalive_s, self._keepalive_retry_s))
+        if self._bis_lost:
+            wake = min(wake, self._bis_next_try_s)
+        return wake
 
-    # -- CAN: one cycle per SYNC ---------------------------------------------------------
-    def _can_cycle(self) -> None:
-        client = self.pump.client
-        try:
-            sync = client.wait_sync(self.settings.sync_timeout_s)
-        except (can.CanError, *LINK_ERRORS) as error:
-            self.log.write("error", None, device="pump", error=f"waiting for SYNC: {error!r}")
-            self._sleep(min(self.settings.sync_timeout_s, 0.1))
-            return
-        if sync is None:
-            if client.bus_closed:
+    def _pass(self) -> None:
+        clock = self.clock
+        self._samples += self._read_bis()      # what the last pass's own waits drained
+        if not self._trigger_pending():
+            clock.wait(self._wake_s())
+            self._samples += self._read_bis()
+        now = clock.now()
+        if self.pump_kind == "can":
+            client = self.pump.client
+            triggered = client.take_sync()
+            if not triggered and client.bus_closed:
                 self.stop("rig gone: CAN bus closed")
+                return
+        else:
+            triggered = bool(self._samples)
+        self._heard(now)
+        if triggered:
+            self._cycle(now)
+            self._next_cycle_s = now + self.settings.period_s + self.settings.sample_overdue_s
+        elif now >= self._next_cycle_s:
+            self.counters["timer_cycles"] += 1
+            self._cycle(now, on_timer=True)
+            self._next_cycle_s = now + self.settings.period_s
+        else:
+            self._driver_timers(now)
+
+    def _trigger_pending(self) -> bool:
+        if self.pump_kind == "can":
+            return self.pump.client.sync_pending
+        return bool(self._samples)
+
+    def _heard(self, now: float) -> None:
+        """Anything read on any channel counts as a sign of the devices (rig_gone_after_s)."""
+        total = sum(ch.read for ch in (getattr(self.bis, "_counts", None),
+                                       getattr(self.pump.client, "_counts", None)) if ch is not None)
+        if total != self._heard_counts:
+            self._heard_counts = total
+            self._last_heard_s = now
+
+    def _driver_timers(self, now: float) -> None:
+        if self.pump_kind == "can":
+            if self.pump.client.send_heartbeat_if_due(now):
+                self.counters["heartbeats"] += 1
             return
-        t_s = float(sync)
-        self._last_sync_s = self._mono()
-        samples = self._read_bis(0.0)
-        proposed, _ = self._feed(self._timed(samples, t_s), t_s)
-        observation, records = self.pump.observation(t_s)
+        if (self._last_rate is not None or self.cycles) and now >= max(self.pump.client.next_keepalive_s,
+                                                                        self._keepalive_retry_s):
+            was_lost = self.pump.port_lost
+            record = self.pump.keep_alive(now, self._wall())
+            if not record.get("ok"):     # not again at once: the next try a period on
+                self._keepalive_retry_s = self.clock.now() + self.settings.period_s
+            self.counters["keep_alives"] += 1
+            self.log.write("keep_alive", now, **record)
+            if record.get("port_lost") and not was_lost:
+                self.log.write("port_lost", now, device="pump", error=record.get("error"))
+            self._follow_up_pump(now)
+
+    def _cycle(self, now: float, on_timer: bool = False) -> None:
+        samples, self._samples = self._samples, []
+        if self.pump_kind == "serial" and samples:
+            self.pump.begin_cycle(now)      # the pump answers while the rate is worked out
+        proposed = self._feed(samples, now)
+        observation, records = self.pump.observation(now)
         for kind, fields in records:
-            self.log.write(kind, t_s, **fields)
-        decision = self.supervisor.decide(t_s, proposed, observation)
-        self._log_decision(decision)
-        try:
-            rate_ml_h = client.command_rate(decision.rate_mg_min)
-            self.log.write("command", t_s, rate_mg_min=decision.rate_mg_min, rate_ml_h=rate_ml_h)
-            self.counters["commands"] += 1
-            self._last_rate = decision.rate_mg_min
-        except (can.CanError, RuntimeError, ValueError, *LINK_ERRORS) as error:
-            self.counters["command_failures"] += 1
-            self.log.write("command", t_s, rate_mg_min=decision.rate_mg_min, ok=False, error=repr(error))
-        self._follow_up(t_s, decision)
+            self.log.write(kind, now, **fields)
+        decision = self.supervisor.decide(now, proposed, observation)
+        self._log_decision(decision, on_timer)
+        rate = decision.rate_mg_min
+        if self.pump_kind == "can":
+            self._can_command(now, rate)
+        elif not on_timer or (self._last_rate is None and rate > 0) or (
+                self._last_rate is not None and rate != self._last_rate):
+            self._serial_command(now, rate, on_timer)
+        self._follow_up(now, decision)
         self.cycles += 1
 
-    # -- Asena: one cycle per BIS wake-up ---------------------------------------------------
-    def _serial_cycle(self) -> None:
-        samples = self._read_bis(self.settings.sample_timeout_s / self.speed)
-        now = self._mono()
-        if samples:
-            self._last_sample_s = now
-            timed = self._timed(samples, None)
-            # the pump answers the cycle's first command while the rate is worked out
-            self.pump.begin_cycle(timed[-1][3])
-            proposed, t_s = self._feed(timed, None)
-            self._bus_anchor = (t_s, now)
-            decision = self.supervisor.decide(t_s, proposed, self.pump.observation(t_s)[0])
-            self._log_decision(decision)
-            self._serial_command(t_s, decision.rate_mg_min, now)
-            self._follow_up(t_s, decision)
-            self.cycles += 1
-            return
-        t_s = self._estimated_bus_time(now)
-        if self._last_pump_t_s is not None and t_s - self._last_pump_t_s < self.settings.keepalive_every_s:
-            return
-        # No sample for a while: decide at the estimated time (hold, fallback)
-        # and keep the pump's remote control alive; a rate change needs a cycle.
-        self._estimated_t_s = t_s
-        decision = self.supervisor.decide(t_s, None, self.pump.observation(t_s)[0])
-        self._log_decision(decision, estimated=True)
-        rate = decision.rate_mg_min
-        if (self._last_rate is None and rate > 0) or (self._last_rate is not None and rate != self._last_rate):
-            self._serial_command(t_s, decision.rate_mg_min, now, estimated=True)
-        else:
-            was_lost = self.pump.port_lost
-            record = self.pump.keep_alive(t_s, now)
-            self._last_pump_t_s = t_s
-            self.counters["keep_alives"] += 1
-            self.log.write("keep_alive", t_s, estimated=True, **record)
-            if record.get("port_lost") and not was_lost:
-                self.log.write("port_lost", t_s, device="pump", error=record.get("error"))
-        self._follow_up(t_s, decision)
+    def _can_command(self, t_s: float, rate_mg_min: float) -> None:
+        client = self.pump.client
+        client.begin_cycle(t_s)
+        try:
+            rate_ml_h = client.command_rate(rate_mg_min)
+            self.log.write("command", t_s, rate_mg_min=rate_mg_min, rate_ml_h=rate_ml_h)
+            self.counters["commands"] += 1
+            self._last_rate = rate_mg_min
+        except (can.CanError, RuntimeError, ValueError, *LINK_ERRORS) as error:
+            self.counters["command_failures"] += 1
+            self.log.write("command", t_s, rate_mg_min=rate_mg_min, ok=False, error=repr(error))
 
-    def _estimated_bus_time(self, now: float) -> float:
-        """Bus time with no BIS frame to tell it (Asena pump only): the last sample's
-        time plus the wall clock since, times the rig's speed. In realtime this is
-        close; in lockstep the rig does not wait for a controller on ticks without
-        a sample, so bus time runs ahead of it and holds/fallbacks come late in
-        bus time (no better estimate exists without frames)."""
-        if self._bus_anchor is None:
-            return (now - self._start_s) * self.speed
-        t_s, wall = self._bus_anchor
-        return t_s + (now - wall) * self.speed
-
-    def _serial_command(self, t_s: float, rate_mg_min: float, now: float, estimated: bool = False) -> None:
+    def _serial_command(self, t_s: float, rate_mg_min: float, on_timer: bool = False) -> None:
         if self.pump.needs_reinitialise():     # port lost or remote refused: try first
             self._reinitialise(t_s, "port lost or remote control refused")
         was_lost = self.pump.port_lost
-        record = self.pump.cycle(t_s, rate_mg_min, now)
-        self._last_pump_t_s = t_s
-        extra = {"estimated": True} if estimated else {}
+        record = self.pump.cycle(t_s, rate_mg_min, self._wall())
+        extra = {"on_timer": True} if on_timer else {}
         self.log.write("command", t_s, rate_mg_min=rate_mg_min, **extra, **record)
         if record.get("ok"):
             self.counters["commands"] += 1
@@ -704,25 +720,14 @@ class ControlLoop:
                 self.log.write("port_lost", t_s, device="pump", error=record.get("error"))
 
     # -- shared steps ------------------------------------------------------------------------
-    def _timed(self, samples: list[BisSample], arrival_t_s: float | None) -> list[tuple]:
-        """Each sample with its monotonic time, whether its source's clock went back, and
-        the bus time it is checked at (known before the work: a cycle can begin early)."""
-        timed = []
-        for sample in samples:
-            sample_t_s, went_back = self.clock.map(sample.t_s)
-            # the supervisor's time never goes back behind an estimated decision
-            t_s = arrival_t_s if arrival_t_s is not None else max(sample_t_s, self._estimated_t_s or sample_t_s)
-            timed.append((sample, sample_t_s, went_back, t_s))
-        return timed
-
-    def _feed(self, timed: list[tuple], arrival_t_s: float | None) -> tuple[float | None, float]:
-        """Check every sample (from _timed), feed the valid ones; (the newest output or None, bus time)."""
+    def _feed(self, samples: list[BisSample], t_s: float) -> float | None:
+        """Check every sample at clock time t_s, feed the valid ones; the newest output or None.
+        The algorithm gets the device's own sample times (made monotonic by SampleClock)."""
         proposed = None
-        t_s = arrival_t_s
-        for sample, sample_t_s, went_back, t_s in timed:
+        for sample in samples:
+            sample_t_s, went_back = self.sample_clock.map(sample.t_s)
             if went_back:
-                self.log.write("bis_clock_reset", arrival_t_s if arrival_t_s is not None else sample_t_s,
-                               sample_t_s=sample.t_s, continued_at_s=sample_t_s)
+                self.log.write("bis_clock_reset", t_s, sample_t_s=sample.t_s, continued_at_s=sample_t_s)
             check = self.supervisor.check_sample(sample, t_s)
             self.counters["samples"] += 1
             self.log.write("sample", t_s, sample_t_s=sample_t_s, sample=sample, fed=check.fed,
@@ -736,12 +741,10 @@ class ControlLoop:
                 proposed = math.nan
                 self.log.write("error", t_s, device="algorithm", error=repr(error))
             self.log.write("algorithm", t_s, rate_mg_min=proposed, sample_t_s=sample_t_s)
-        if t_s is None:
-            t_s = self.clock.last_s if self.clock.last_s is not None else 0.0
-        return proposed, t_s
+        return proposed
 
-    def _log_decision(self, decision: Decision, estimated: bool = False) -> None:
-        extra = {"estimated": True} if estimated else {}
+    def _log_decision(self, decision: Decision, on_timer: bool = False) -> None:
+        extra = {"on_timer": True} if on_timer else {}
         fields = decision.record()
         t_s = fields.pop("t_s")
         fields["decision"] = fields.pop("kind")      # the record's own kind is "decision"
@@ -759,68 +762,66 @@ class ControlLoop:
                 self.log.write("acknowledge", t_s, alarms=decision.alarms, ok=False, error=repr(error))
         if decision.reinitialise and self.pump.reinitialise_when_silent:
             self._reinitialise(t_s, "pump silent")
-        elif self.pump.needs_reinitialise():
+        else:
+            self._follow_up_pump(t_s)
+
+    def _follow_up_pump(self, t_s: float) -> None:
+        if self.pump.needs_reinitialise():
             self._reinitialise(t_s, "pump rebooted or port lost")
 
     def _reinitialise(self, t_s: float, why: str) -> None:
         """Reopen / re-initialise the pump through its driver, at most every reopen_every_s."""
-        now = self._mono()
+        now = self.clock.now()
         if now < self._reinit_next_try_s:
             return
         self._reinit_next_try_s = now + self.settings.reopen_every_s
         try:
             info = self.pump.reinitialise()
+        except ClockLost:
+            raise
         except Exception as error:   # the driver's failure: retried at the next opportunity
             self.log.write("reinitialise", t_s, reason=why, ok=False, error=repr(error))
             return
         self.counters["reinitialisations"] += 1
         self.log.write("reinitialise", t_s, reason=why, ok=True, info=info)
 
-    def _read_bis(self, timeout_s: float) -> list[BisSample]:
-        now = self._mono()
+    def _read_bis(self) -> list[BisSample]:
+        now = self.clock.now()
         if self._bis_lost:
-            if now >= self._bis_next_try_s:
-                self._bis_next_try_s = now + self.settings.reopen_every_s
-                try:
-                    self.bis.reopen(wait_s=REOPEN_ATTEMPT_WAIT_S)
-                except BIS_ERRORS as error:
-                    self._bis_failures += 1
-                    if self._bis_failures in (1, 10) or self._bis_failures % 100 == 0:
-                        self.log.write("reconnect", self._current_t_s(), device="bis", ok=False,
-                                       attempts=self._bis_failures, error=repr(error))
-                else:
-                    self._bis_lost = False
-                    self.counters["reconnects"] += 1
-                    self.log.write("reconnect", self._current_t_s(), device="bis", ok=True,
-                                   attempts=self._bis_failures + 1)
-            if self._bis_lost:
-                if timeout_s > 0:
-                    self._sleep(timeout_s)
+            if now < self._bis_next_try_s:
                 return []
+            self._bis_next_try_s = now + self.settings.reopen_every_s
+            try:
+                self.bis.reopen(wait_s=REOPEN_ATTEMPT_WAIT_S)
+            except BIS_ERRORS as error:
+                self._bis_failures += 1
+                if self._bis_failures in (1, 10) or self._bis_failures % 100 == 0:
+                    self.log.write("reconnect", now, device="bis", ok=False,
+                                   attempts=self._bis_failures, error=repr(error))
+                return []
+            self._bis_lost = False
+            self.counters["reconnects"] += 1
+            self.log.write("reconnect", now, device="bis", ok=True, attempts=self._bis_failures + 1)
         try:
-            return list(self.bis.read_samples(timeout_s))
+            return list(self.bis.read_samples(0))
         except BIS_ERRORS as error:
             self._bis_lost = True
             self._bis_failures = 0
             self._bis_next_try_s = now + self.settings.reopen_every_s
             self.counters["bis_port_lost"] += 1
-            self.log.write("port_lost", self._current_t_s(), device="bis", error=repr(error))
+            self.log.write("port_lost", now, device="bis", error=repr(error))
             return []
 
     def _check_rig(self) -> None:
-        now = self._mono()
-        if now < self._next_rig_check_s:
+        now = self.clock.now()
+        limit = self.settings.rig_gone_after_s
+        if now - self._last_heard_s > limit:
+            self.stop(f"rig gone: nothing from any device for {now - self._last_heard_s:.1f} s "
+                      f"(limit {limit:g} s)")
             return
-        self._next_rig_check_s = now + self.settings.check_rig_every_s
+        wall = self._wall()
+        if wall < self._next_rig_check_wall:
+            return
+        self._next_rig_check_wall = wall + self.settings.check_rig_every_s
         if self.endpoints_path is not None and not os.path.exists(self.endpoints_path):
             self.stop("rig gone: endpoints file removed")
-            return
-        limit = self.settings.rig_gone_after_s
-        if self.pump_kind == "can":
-            if now - self._last_sync_s > limit:
-                self.stop(f"rig gone: no SYNC for {now - self._last_sync_s:.1f} s (limit {limit:g} s)")
-        else:
-            heard = self.pump.last_heard_wall_s or self._start_s
-            quiet = now - max(self._last_sample_s, heard)
-            if quiet > limit:
-                self.stop(f"rig gone: no BIS sample and no pump reply for {quiet:.1f} s (limit {limit:g} s)")

@@ -1,9 +1,14 @@
 """The controller's driver for the syringe pump over CANopen (protocol/spec/canopen-pump.md).
 
 A stock canopen `RemoteNode` built from the EDS alone, on a `canopen.Network`.
-Time is the bus's: the SYNC count (one SYNC per simulation tick, Ts = 1 s),
-never the wall clock; the client's own heartbeat is produced on SYNC, not by
-canopen's wall-clock heartbeat thread.
+Time is the clock's (protocol/clock.py; a WallClock unless one is given): the
+bus is watched by it (channel "can", frames counted), SDO and status waits are
+deadlines on it, the client's own heartbeat is produced on its own timer
+(`next_heartbeat_s`, `begin_cycle`, `send_heartbeat_if_due`), not by canopen's
+wall-clock heartbeat thread, and the pump's heartbeats are stamped with it
+(`last_pump_heartbeat_t_s`). SYNC is what it is on a real bus, the PDO trigger:
+`take_sync()` says one came. (`wait_sync` and the SYNC counts remain for tools
+that count SYNCs on purpose, such as the conformance tester.)
 
 No reader thread: the caller's thread reads the bus (a socketcand bus's TCP
 socket directly, any other through `bus.recv`) and hands every frame, in bus
@@ -71,6 +76,7 @@ from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
 from controller.pump_units import PumpRateUnits
 from protocol import pump_profile as pp
+from protocol.clock import WallClock
 from protocol.links import open_can
 
 log = logging.getLogger("hil.pump_can_client")
@@ -267,6 +273,27 @@ class _SocketcandReader:
         return frames
 
 
+class _CountedBus:
+    """The client's python-can bus with the frames canopen sends through it counted (SDO
+    requests, NMT): the clock's barrier compares them with the rig's."""
+
+    def __init__(self, bus, counts):
+        self._bus, self._counts = bus, counts
+
+    def __getattr__(self, name):
+        return getattr(self._bus, name)
+
+    def send(self, msg, timeout=None) -> None:
+        self._bus.send(msg, timeout)
+        self._counts.written += 1
+
+    def recv(self, timeout=None):
+        return self._bus.recv(timeout)
+
+    def shutdown(self) -> None:
+        self._bus.shutdown()
+
+
 def _check_int(name: str, value, low: int, high: int) -> int:
     if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
         raise ValueError(f"{name}: must be an integer {low}..{high}, got {value!r}")
@@ -279,7 +306,7 @@ class CanopenPumpClient:
                  consumer_timeout_ms: int = 3000, pump_timeout_syncs: int | None = None,
                  auto_reinitialise: bool = False, bootup_wait_s: float = DEFAULT_BOOTUP_WAIT_S,
                  sdo_timeout_s: float = DEFAULT_SDO_TIMEOUT_S,
-                 status_wait_s: float = DEFAULT_STATUS_WAIT_S, on_emergency=None):
+                 status_wait_s: float = DEFAULT_STATUS_WAIT_S, on_emergency=None, clock=None):
         self.node_id = _check_int("node_id", node_id, 1, 127)
         self.own_node_id = _check_int("own_node_id", own_node_id, 1, 127)
         if self.own_node_id == self.node_id:
@@ -300,6 +327,11 @@ class CanopenPumpClient:
                       "heartbeats_tx": 0, "rpdo_tx": 0, "bootups_seen": 0, "bus_errors": 0}
 
         self._lock = threading.Lock()       # state shared with threads other than the reader
+        self.clock = clock if clock is not None else WallClock()
+        self._counts = self.clock.channel("can")
+        self._last_heartbeat_sent_t_s: float | None = None
+        self._pump_heartbeat_t_s: float | None = None
+        self._sync_taken = -1               # the latest SYNC take_sync() reported
         self._sync_count = -1               # count of the latest SYNC seen (first SYNC = 0)
         self._handed_sync = -1              # the latest SYNC wait_sync returned
         self._last_heartbeat_sent_sync: int | None = None
@@ -328,16 +360,16 @@ class CanopenPumpClient:
         self._frames: deque[tuple[int, bytearray, float]] = deque()   # read, not yet handed on
 
         self.network = canopen.Network()   # never network.connect(): no Notifier thread
-        self.network.bus = open_can(can_config)
+        raw_bus = open_can(can_config)
         # python-can's socketcand client keeps its TCP socket in a name-mangled attribute
         # (the rig's pump_can.bus_fds reads it the same way). With it the client reads
         # the frames itself (_SocketcandReader; EOF is seen at once) and writes the
         # heartbeat and the RPDO in one send. Without it (python-can renamed it, or
         # another interface) python-can's bus.recv and bus.send serve as usual.
-        bus = self.network.bus
-        sock = getattr(bus, "_SocketCanDaemonBus__socket", None)
+        sock = getattr(raw_bus, "_SocketCanDaemonBus__socket", None)
         self._sock = sock if isinstance(sock, socket.socket) else None
-        self._tcp_quickack = bool(getattr(bus, "_SocketCanDaemonBus__tcp_tune", False))
+        self._tcp_quickack = bool(getattr(raw_bus, "_SocketCanDaemonBus__tcp_tune", False))
+        self.network.bus = _CountedBus(raw_bus, self._counts)      # canopen's sends are counted
         self._socketcand = (_SocketcandReader(self._sock, self._tcp_quickack)
                             if self._sock is not None else None)
         self.node = canopen.RemoteNode(self.node_id, str(eds_path))
@@ -368,15 +400,30 @@ class CanopenPumpClient:
         if sorted(self._rpdo_layout.indices) != sorted((pp.COMMAND_WORD.index, pp.RATE_SETPOINT.index)):
             raise ValueError(f"{eds_path}: RPDO1 must map the command word and the rate setpoint, "
                              f"maps {[hex(i) for i in self._rpdo_layout.indices]}")
+        self.clock.watch(self._counts, self._bus_fd(raw_bus), self._drain)
 
+    def _bus_fd(self, bus) -> int | None:
+        if self._sock is not None:
+            return self._sock.fileno()
+        try:
+            fd = bus.fileno()
+        except (AttributeError, NotImplementedError, OSError, ValueError):
+            return None
+        return fd if isinstance(fd, int) and fd >= 0 else None
+
+    def _drain(self) -> bool:
+        """The clock's drain for the bus: what has arrived, handed on; whether any came."""
+        before = self._counts.read
+        handed = self.poll()
+        return handed > 0 or self._counts.read > before or self._bus_closed
     # ----- bring-up ------------------------------------------------------------------
     def connect(self) -> PumpInfo:
         """Find the pump, read its configuration, arm its consumer heartbeat, start it."""
-        if not self._run_bus_until(self._seen_pump.is_set, self.bootup_wait_s):
-            # The rig produces heartbeats in simulation time, and in lockstep its
-            # clock waits for a controller: a silent pump may still answer SDO.
-            log.info("no boot-up or heartbeat from node %d within %.1f s; trying SDO",
-                     self.node_id, self.bootup_wait_s)
+        self.poll()
+        if not self._seen_pump.is_set():
+            # No wait for a boot-up: the rig produces heartbeats in simulation time, and in
+            # lockstep its clock waits for a controller; a silent pump may still answer SDO.
+            log.info("no boot-up or heartbeat from node %d yet; trying SDO", self.node_id)
         self._configure()
         return self.info
 
@@ -471,6 +518,56 @@ class CanopenPumpClient:
         return self._sync_count > self._handed_sync
 
     @property
+    def sync_pending(self) -> bool:
+        """A SYNC has been read that take_sync() has not reported yet."""
+        return self._sync_count > self._sync_taken
+
+    def take_sync(self) -> bool:
+        """Did a SYNC come since the last call (what has arrived is read first)? The PDO
+        trigger: a control cycle answers it."""
+        self.poll()
+        sync = self._sync_count
+        if sync <= self._sync_taken:
+            return False
+        if self._sync_taken >= 0:
+            self.stats["syncs_skipped"] += sync - self._sync_taken - 1
+        self._sync_taken = sync
+        return True
+
+    @property
+    def heartbeat_period_s(self) -> float:
+        return self.heartbeat_period_syncs * SYNC_PERIOD_S
+
+    @property
+    def next_heartbeat_s(self) -> float:
+        """When our next heartbeat is due on the clock (inf: none to send)."""
+        if not (self._ready and self.heartbeat_enabled) or self._bus_closed:
+            return math.inf
+        if self._last_heartbeat_sent_t_s is None:
+            return self.clock.now()
+        return self._last_heartbeat_sent_t_s + self.heartbeat_period_s
+
+    def begin_cycle(self, t_s: float) -> None:
+        """A control cycle at clock time t_s: a due heartbeat goes with its RPDO (in the same
+        send), and with `auto_reinitialise` a rebooted pump is configured again."""
+        if t_s >= self.next_heartbeat_s:
+            self._heartbeat_due = self._sync_count
+        if self._rebooted and self.auto_reinitialise:
+            try:
+                self.reinitialise()
+            except PumpNotResponding as error:
+                log.warning("re-initialising the pump failed (will retry): %s", error)
+
+    def send_heartbeat_if_due(self, t_s: float) -> bool:
+        """Between cycles: our heartbeat, alone, when it is due at t_s (or one marked due by
+        begin_cycle went without an RPDO)."""
+        if self._heartbeat_due is None and t_s < self.next_heartbeat_s:
+            return False
+        self._heartbeat_due = self._sync_count
+        self._flush_heartbeat()
+        return True
+
+    @property
     def bus_closed(self) -> bool:
         """The bus's connection was closed by the other end (or failed): no frame will come."""
         return self._bus_closed
@@ -520,7 +617,7 @@ class CanopenPumpClient:
             {pp.COMMAND_WORD.index: word, pp.RATE_SETPOINT.index: setpoint_raw}))
         with self._lock:
             heartbeat, self._heartbeat_due = self._heartbeat_due, None
-        if heartbeat is None:
+        if heartbeat is None or self._bus_closed:
             self._send_frames(rpdo)
         else:
             # the heartbeat first, as on the wire before: the pump sees it in this window
@@ -539,6 +636,7 @@ class CanopenPumpClient:
                 self.network.send_message(can_id, data)
             return
         text = "".join(socketcand_send_text(can_id, data) for can_id, data in frames)
+        self._counts.written += len(frames)
         with self.network.send_lock:
             self._sock.sendall(text.encode("ascii"))
             if self._tcp_quickack:          # as python-can's send with tcp_tune
@@ -614,6 +712,15 @@ class CanopenPumpClient:
         return self._last_heartbeat_sent_sync
 
     @property
+    def pump_timeout_s(self) -> float:
+        return self.pump_timeout_syncs * SYNC_PERIOD_S
+
+    @property
+    def last_pump_heartbeat_t_s(self) -> float | None:
+        """The clock time at which the pump's last heartbeat (or boot-up) arrived."""
+        return self._pump_heartbeat_t_s
+
+    @property
     def last_pump_heartbeat_sync(self) -> int | None:
         """The SYNC count at which the pump's last heartbeat (or boot-up) arrived."""
         return self._pump_heartbeat_sync
@@ -650,24 +757,27 @@ class CanopenPumpClient:
 
         One thread reads at a time; the others wait and look at done() again
         after each batch it handed on (their frames are the same stream)."""
-        deadline = time.monotonic() + timeout_s
+        clock = self.clock
+        deadline = clock.now() + timeout_s
         while True:
             with self._bus_lock:
                 while True:
                     if done():
                         return True
-                    left = deadline - time.monotonic()
+                    left = deadline - clock.now()
                     if self._bus_closed or left <= 0:
                         return False
                     if self._take_turn():
                         break
                     self._bus_waiters += 1
                     try:
-                        self._bus_cond.wait(left)
+                        self._bus_cond.wait(min(left, DEAD_BUS_WAIT_S))
                     finally:
                         self._bus_waiters -= 1
             try:
-                self._read_batch(left)
+                if not self._frames and not done():
+                    clock.wait(deadline, reply_expected=True)    # drains the bus (poll)
+                self._read_batch(0.0)
             finally:
                 self._end_turn()
 
@@ -723,6 +833,8 @@ class CanopenPumpClient:
         deadline = time.monotonic() + timeout_s
         while True:
             frames = reader.read(timeout_s)
+            if frames:
+                self._counts.read += len(frames)
             if frames is None:
                 if not self._bus_closed:
                     log.warning("CAN bus closed by the other end (%s)", bus.channel_info)
@@ -739,6 +851,7 @@ class CanopenPumpClient:
         try:
             msg = bus.recv(timeout_s)
             while msg is not None:
+                self._counts.read += 1
                 if not (msg.is_error_frame or msg.is_remote_frame):   # as canopen's MessageListener
                     self._frames.append((msg.arbitration_id, msg.data, msg.timestamp))
                 if len(self._frames) >= MAX_FRAMES_PER_BATCH:
@@ -775,6 +888,7 @@ class CanopenPumpClient:
     def _on_pump_heartbeat(self, state: int) -> None:
         with self._lock:
             self._pump_heartbeat_sync = self._sync_count
+            self._pump_heartbeat_t_s = self.clock.now()
             previous, self._pump_state = self._pump_state, state
             if self._ready and (state == pp.NMT_BOOTUP or (
                     state == pp.NMT_PRE_OPERATIONAL and previous == pp.NMT_OPERATIONAL)):
@@ -815,12 +929,14 @@ class CanopenPumpClient:
 
     def _heartbeat_sent(self, sync: int | None) -> None:
         self._last_heartbeat_sent_sync = self._sync_count if sync is None else sync
+        self._last_heartbeat_sent_t_s = self.clock.now()
         self.stats["heartbeats_tx"] += 1
 
     def close(self) -> None:
         """Shut the bus; idempotent."""
         self._ready = False
         self._bus_closed = True          # a wait in another thread ends instead of spinning
+        self.clock.unwatch(self._counts)
         if self.network.bus is not None:
             try:
                 self.network.disconnect()

@@ -21,14 +21,17 @@ rate, and `cycle()` reads that reply. The wire carries the same frames in the
 same order either way, one command at a time; any other command in between
 makes cycle() send its own.
 
+Time is the clock's (protocol/clock.py; a WallClock unless one is given): the
+reply timeout and the keep-alive are deadlines on it, and the port is watched
+by it (channel "pump"), so a lockstep run sends the same frames every time.
+
 The keep-alive is due (protocol/spec/asena.md, "Keep-alive rule") when no
-REMOTE_CTRL^ENABLED has been answered for 1 s of bus time, as infupy sends it,
+REMOTE_CTRL^ENABLED has been answered for 1 s of the clock, as infupy sends it,
 or for a quarter of the pump's watchdog if that is shorter (`keepalive_period_s`,
-COMMS_RESPONSE_MAX read at connect), counted in the
-bus time `t_s` the caller gives (the cycle's BIS sample time), so a lockstep
-run sends the same frames every time. Without `t_s` (or after connect(), or
-when bus time went back) it is sent. The caller must still come at least once
-per watchdog: `keep_alive(t_s)` alone is enough between cycles.
+COMMS_RESPONSE_MAX read at connect); `next_keepalive_s` says when. A cycle
+sends it first when due; between cycles the caller keeps its own timer on
+`next_keepalive_s` and calls `keep_alive()` (the pump's watchdog does not care
+whether BIS samples come).
 
 Units: mg/min in, ml/h on the wire, converted with the concentration read from
 the pump (`INF_CONC`, a project extension; a pump that does not know it, such
@@ -39,7 +42,7 @@ commanded as a stop; nothing is clamped up or down, so a rate above the
 syringe's limit comes back as the pump's OUT_OF_RANGE error.
 
 Failures:
-- a command with no reply within `reply_timeout_s` (wall clock, default
+- a command with no reply within `reply_timeout_s` (of the clock, default
   0.5 s as the drivers allow; `retries` re-sends, default 0) raises
   `PumpTimeout`: a silent pump is detected within
   (retries + 1) * reply_timeout_s of the command being sent;
@@ -61,9 +64,12 @@ from controller import serial_port
 from controller.pump_units import PumpRateUnits
 from protocol import asena as a
 from protocol.asena import ErrorCode
+from protocol.clock import WallClock
 from protocol.links import ASENA_BAUD, LinkError, open_serial
 
-READ_SLICE_S = 0.02     # granularity of the reply wait (a read returns as soon as bytes arrive)
+READ_SLICE_S = 0.02     # pyserial's read timeout on the port (reads never wait: the clock does)
+WRITE_WAIT_S = 1.0      # wall: how long a write may wait for room in the port (an I/O guard)
+RETRY_EVERY_S = 0.05    # reopen(): one attempt this often (of the clock)
 KEEPALIVE_PERIOD_S = 1.0    # keep-alive every 1 s of bus time (as infupy) ...
 KEEPALIVE_FRACTION = 0.25   # ... or every quarter of the pump's watchdog, if that is shorter
 
@@ -136,7 +142,7 @@ class CycleResult:
 class AsenaPumpClient:
     def __init__(self, port: str, baudrate: int = ASENA_BAUD,
                  reply_timeout_s: float = a.REPLY_TIMEOUT_S, retries: int = 0,
-                 concentration_mg_ml: float | None = None):
+                 concentration_mg_ml: float | None = None, clock=None):
         if not (isinstance(reply_timeout_s, (int, float)) and reply_timeout_s > 0):
             raise ValueError(f"AsenaPumpClient reply_timeout_s must be > 0 s, got {reply_timeout_s!r}")
         if isinstance(retries, bool) or not isinstance(retries, int) or retries < 0:
@@ -154,7 +160,10 @@ class AsenaPumpClient:
         self.last_status: a.StatusReply | None = None
         self.stale_replies = 0          # replies that came too late or unasked, discarded
         self.timeouts = 0
-        self.keepalive_t_s: float | None = None   # bus time of the last keep-alive answered
+        self.keepalive_t_s: float | None = None   # clock time of the last keep-alive answered
+        self.clock = clock if clock is not None else WallClock()
+        self._counts = self.clock.channel("pump")
+        self._frames: list = []         # decoded by the clock's drain, not yet taken
         self._ser = None
         self._port = None               # controller.serial_port: FdPort or PyserialPort over self._ser
         self._decoder = a.AsenaDecoder()
@@ -171,11 +180,14 @@ class AsenaPumpClient:
                 self._ser = open_serial(self.port, self.baudrate, timeout_s=READ_SLICE_S)
             except LinkError as error:
                 raise PumpPortLost(self.port, str(error)) from error
-            self._port = serial_port.wrap(self._ser)
+            self._port = serial_port.wrap(self._ser, self._counts)
             self._decoder = a.AsenaDecoder()
+            self._frames = []
+            self.clock.watch(self._counts, serial_port.fileno(self._ser), self._drain)
 
     def _drop_port(self) -> None:
         if self._ser is not None:
+            self.clock.unwatch(self._counts)
             try:
                 self._ser.close()
             except (serial.SerialException, OSError):
@@ -195,15 +207,16 @@ class AsenaPumpClient:
     def reopen(self, wait_s: float = 5.0) -> PumpInfo:
         """The port vanished (device restart): wait up to wait_s for it, then connect() again."""
         self._drop_port()
-        deadline = time.monotonic() + wait_s
+        deadline = self.clock.now() + wait_s
         while True:
             try:
                 return self.connect()
             except (PumpPortLost, PumpTimeout):
                 self._drop_port()
-                if time.monotonic() >= deadline:
+                now = self.clock.now()
+                if now >= deadline:
                     raise
-                time.sleep(0.05)
+                self.clock.wait(min(now + RETRY_EVERY_S, deadline))
 
     def reinitialise(self, wait_s: float = 5.0) -> PumpInfo:
         """The supervisor's "re-initialise the pump" (same name as the CAN client's)."""
@@ -256,12 +269,21 @@ class AsenaPumpClient:
         starved the watchdog: the fault study's serial-loss sessions lost remote control.)"""
         return min(KEEPALIVE_PERIOD_S, self._info().response_max_ms / 1000.0 * KEEPALIVE_FRACTION)
 
-    def keep_alive_due(self, t_s: float | None) -> bool:
-        """Is a REMOTE_CTRL^ENABLED due at bus time t_s (None: unknown, so yes)?"""
+    def keep_alive_due(self, t_s: float | None = None) -> bool:
+        """Is a REMOTE_CTRL^ENABLED due at clock time t_s (default now)?"""
         last = self.keepalive_t_s
-        if t_s is None or last is None or t_s < last:    # bus time went back: a device restarted
+        if t_s is None:
+            t_s = self.clock.now()
+        if last is None or t_s < last:
             return True
         return t_s - last >= self.keepalive_period_s
+
+    @property
+    def next_keepalive_s(self) -> float:
+        """When the next keep-alive is due, on the clock (now, if it is due already)."""
+        if self.keepalive_t_s is None or self.info is None:
+            return self.clock.now()
+        return self.keepalive_t_s + self.keepalive_period_s
 
     def begin_cycle(self, t_s: float | None = None) -> bool:
         """Send the first command of the cycle at bus time t_s now (the keep-alive if
@@ -271,10 +293,10 @@ class AsenaPumpClient:
         if self._port is None or self.info is None or self._early is not None:
             return False
         command = a.RemoteCtrl(True, self.info.key) if self.keep_alive_due(t_s) else a.StatusQuery()
-        deadline = time.monotonic() + self.reply_timeout_s
+        deadline = self.clock.now() + self.reply_timeout_s
         try:
             self._discard_stale()
-            if not self._port.write(a.encode_command(command), deadline):
+            if not self._port.write(a.encode_command(command), time.monotonic() + WRITE_WAIT_S):
                 return False
         except (serial.SerialException, OSError):
             return False
@@ -330,6 +352,8 @@ class AsenaPumpClient:
     def keep_alive(self, t_s: float | None = None):
         """REMOTE_CTRL^ENABLED^key alone (at bus time t_s, if known): RemoteCtrlReply,
         or the ErrorReply (then the next cycle sends it again)."""
+        if t_s is None:
+            t_s = self.clock.now()
         reply = self._transact(a.RemoteCtrl(True, self._info().key))
         self.keepalive_t_s = t_s if isinstance(reply, a.RemoteCtrlReply) else None
         return reply
@@ -386,9 +410,9 @@ class AsenaPumpClient:
                 if attempt == 0 and early is not None and early[0] == command:
                     deadline, sent = early[1], True  # begin_cycle() sent it
                 else:
-                    deadline = time.monotonic() + self.reply_timeout_s
+                    deadline = self.clock.now() + self.reply_timeout_s
                     self._discard_stale()
-                    sent = self._port.write(frame, deadline)
+                    sent = self._port.write(frame, time.monotonic() + WRITE_WAIT_S)
                 reply = self._await_reply(command.NAME, deadline) if sent else None
             except (serial.SerialException, OSError) as error:
                 self._lost(error)
@@ -397,16 +421,37 @@ class AsenaPumpClient:
         self.timeouts += 1
         raise PumpTimeout(command.NAME, self.reply_timeout_s, self.retries + 1)
 
+    def _drain(self) -> bool:
+        """The clock's drain for this port: what is there, decoded into frames; whether
+        any byte came. A failing port is left for the next exchange to report."""
+        if self._port is None:
+            return False
+        try:
+            data = self._port.read(None)
+        except (serial.SerialException, OSError):
+            self._frames.append(None)        # the next exchange raises PumpPortLost
+            self.clock.unwatch(self._counts)
+            return True
+        if data:
+            self._frames.extend(self._decoder.feed(data))
+        return bool(data)
+
+    def _take_frames(self) -> list:
+        self._drain()
+        frames, self._frames = self._frames, []
+        if None in frames:
+            raise serial.SerialException("the pump's port failed (device disconnected?)")
+        return frames
+
     def _discard_stale(self) -> None:
         # what came before our command is late or unasked: never its reply
-        waiting = self._port.read(None)
-        if waiting:
-            self.stale_replies += len(self._decoder.feed(waiting))
+        self.stale_replies += len(self._take_frames())
 
     def _await_reply(self, name: str, deadline: float):
+        """The reply to `name`, waiting until `deadline` (clock time); None if none came."""
         while True:
             found = None
-            for frame in self._decoder.feed(self._port.read(deadline)):
+            for frame in self._take_frames():
                 reply = a.parse_reply(frame)
                 if found is None and _answers(reply, frame, name):
                     found = reply
@@ -414,8 +459,9 @@ class AsenaPumpClient:
                     self.stale_replies += 1   # the pump replies once; anything else is late or unasked
             if found is not None:
                 return found
-            if time.monotonic() >= deadline:
+            if self.clock.now() >= deadline:
                 return None
+            self.clock.wait(deadline, reply_expected=True)
 
     def _lost(self, error) -> None:
         self._drop_port()

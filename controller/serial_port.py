@@ -1,12 +1,15 @@
 """A serial port as the controller's drivers read and write it: through its file
 descriptor where it has one (a tty: a pty, a USB adapter), else through pyserial.
 
-    port = wrap(ser)               # ser: an open pyserial port (timeout 0)
+    port = wrap(ser, channel)      # ser: an open pyserial port (timeout 0); channel: its counts
     data = port.read(None)         # what is there now, b"" if nothing
     data = port.read(deadline)     # waiting until `deadline` (monotonic) for the first byte
     port.write(data, deadline)     # False: the device would not take it in time
 
-Both raise OSError / serial.SerialException when the device has gone.
+Both raise OSError / serial.SerialException when the device has gone. The bytes
+read and written are counted on `channel` (protocol.clock.Channel), which the
+clock's lockstep barrier compares with the other end's counts; waiting for
+input on simulation time is the clock's (protocol/clock.py), not this module's.
 """
 from __future__ import annotations
 
@@ -19,8 +22,26 @@ import serial
 READ_BYTES = 4096
 
 
-def wrap(ser):
-    return FdPort(ser) if FdPort.fits(ser) else PyserialPort(ser)
+class _Counts:
+    """Where a port counts when nobody asked for counts."""
+    __slots__ = ("written", "read")
+
+    def __init__(self):
+        self.written = self.read = 0
+
+
+def wrap(ser, channel=None):
+    channel = channel if channel is not None else _Counts()
+    return FdPort(ser, channel) if FdPort.fits(ser) else PyserialPort(ser, channel)
+
+
+def fileno(ser) -> int | None:
+    """The port's descriptor for a poll loop, or None (a pyserial URL such as loop://)."""
+    try:
+        fd = ser.fileno()
+    except (AttributeError, OSError, ValueError, NotImplementedError):
+        return None
+    return fd if isinstance(fd, int) else None
 
 
 class FdPort:
@@ -35,8 +56,9 @@ class FdPort:
         # which have none) nor subclasses such as spy://, which must see every byte
         return type(ser) is serial.Serial and isinstance(getattr(ser, "fd", None), int)
 
-    def __init__(self, ser):
+    def __init__(self, ser, channel):
         self.fd = ser.fd
+        self.channel = channel
         self._poll = select.poll()
         self._poll.register(self.fd, select.POLLIN)
 
@@ -53,14 +75,18 @@ class FdPort:
         if not data:    # readable but nothing: the other end closed (as pyserial reports it)
             raise serial.SerialException("device reports readiness to read but returned no data "
                                          "(device disconnected?)")
+        self.channel.read += len(data)
         return data
 
     def write(self, data: bytes, deadline: float) -> bool:
         """All of `data`, or False if the device would not take it before `deadline`."""
         view = memoryview(data)
+        channel = self.channel
         while view:
             try:
-                view = view[os.write(self.fd, view):]
+                n = os.write(self.fd, view)
+                channel.written += n
+                view = view[n:]
             except BlockingIOError:
                 left_ms = int((deadline - time.monotonic()) * 1000)
                 if left_ms <= 0 or not select.select([], [self.fd], [], left_ms / 1000)[1]:
@@ -71,15 +97,20 @@ class FdPort:
 class PyserialPort:
     """Any other pyserial port (a URL such as socket:// or loop://), through its API."""
 
-    def __init__(self, ser):
+    def __init__(self, ser, channel):
         self.ser = ser
+        self.channel = channel
 
     def read(self, deadline: float | None) -> bytes:
         waiting = self.ser.in_waiting
         if waiting or deadline is None:
-            return self.ser.read(waiting) if waiting else b""
-        return self.ser.read(1) + self.ser.read(self.ser.in_waiting)
+            data = self.ser.read(waiting) if waiting else b""
+        else:
+            data = self.ser.read(1) + self.ser.read(self.ser.in_waiting)
+        self.channel.read += len(data)
+        return data
 
     def write(self, data: bytes, _deadline: float) -> bool:
         self.ser.write(data)
+        self.channel.written += len(data)
         return True

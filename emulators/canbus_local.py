@@ -24,6 +24,7 @@ from __future__ import annotations
 import can
 
 from emulators.canbus import CanHub
+from emulators.clock_server import RigChannel
 
 
 class LocalCanBus(can.BusABC):
@@ -33,6 +34,7 @@ class LocalCanBus(can.BusABC):
         self._port = hub.local_port(name)
         self.channel = hub.channel
         self.channel_info = f"in-process node '{name}' on the loopback hub's {hub.channel}"
+        self.counts = RigChannel("can")     # frames sent and received, for the clock's barrier
         super().__init__(channel=hub.channel, can_filters=can_filters, **kwargs)
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
@@ -47,6 +49,7 @@ class LocalCanBus(can.BusABC):
                 self._port.send_frame(msg.arbitration_id, bytes(msg.data[:msg.dlc]), msg.is_extended_id)
         except (ValueError, OSError) as error:
             raise can.CanOperationError(f"cannot send {msg}: {error}") from error
+        self.counts.written += 1
 
     def send_frame(self, can_id: int, data: bytes) -> None:
         """An 11-bit data frame: what send(can.Message(arbitration_id=can_id, data=data)) does,
@@ -57,6 +60,7 @@ class LocalCanBus(can.BusABC):
             self._port.send_frame(can_id, data, False)
         except (ValueError, OSError) as error:
             raise can.CanOperationError(f"cannot send frame 0x{can_id:X}: {error}") from error
+        self.counts.written += 1
 
     def hold_frames(self) -> None:
         """What is sent until release_frames() is forwarded then, in one run (LocalPort.hold)."""
@@ -70,6 +74,7 @@ class LocalCanBus(can.BusABC):
         while True:
             while rx:
                 msg = _message(rx.popleft())
+                self.counts.read += 1
                 if self._filters is None or self._matches_filters(msg):
                     return msg
             if timeout == 0 or not self._port.wait(timeout):
@@ -82,6 +87,31 @@ class LocalCanBus(can.BusABC):
         if not self._is_shutdown:
             self._port.close()
         super().shutdown()
+
+
+class CountingBus:
+    """Any python-can bus with the frames it sends and receives counted (`counts`), for the
+    clock's barrier; everything else is the bus's own."""
+
+    def __init__(self, bus: can.BusABC):
+        self.bus = bus
+        self.counts = RigChannel("can")
+
+    def __getattr__(self, name):
+        return getattr(self.bus, name)
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self.bus.send(msg, timeout)
+        self.counts.written += 1
+
+    def recv(self, timeout: float | None = None):
+        msg = self.bus.recv(timeout)
+        if msg is not None:
+            self.counts.read += 1
+        return msg
+
+    def shutdown(self) -> None:
+        self.bus.shutdown()
 
 
 def frame_sender(bus: can.BusABC):

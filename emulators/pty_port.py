@@ -87,6 +87,23 @@ class PtyStats:
     stale_flushes: int = 0             # times the slave's input queue was flushed at detach
 
 
+class PtyCounts:
+    """A port's bytes written (accepted by the kernel) and read, under a channel name: the
+    rig's end of a device channel as the clock's barrier counts it."""
+    __slots__ = ("name", "_stats")
+
+    def __init__(self, name: str, stats: PtyStats):
+        self.name, self._stats = name, stats
+
+    @property
+    def written(self) -> int:
+        return self._stats.bytes_written
+
+    @property
+    def read(self) -> int:
+        return self._stats.bytes_read
+
+
 def _set_raw(fd: int) -> None:
     tty.setraw(fd, termios.TCSANOW)
     attrs = termios.tcgetattr(fd)
@@ -204,6 +221,9 @@ class PtyPort:
             pass
 
     # -- I/O -----------------------------------------------------------------------------
+    def counts(self, name: str) -> PtyCounts:
+        return PtyCounts(name, self.stats)
+
     def fileno(self) -> int:
         """The master fd, for select/selectors (readable when the host wrote, or hung up)."""
         self._check_closed()

@@ -84,13 +84,16 @@ instant, partial last tick); NEAR_EMPTY when remaining <= `near_empty_ml`
 
 Communication watchdog (simulation time): it runs only once armed, when a
 host has taken control (Asena remote control enabled; CANopen consumer
-heartbeat configured and NMT operational): `arm_watchdog(timeout_s)` (default
-`watchdog_timeout_s` = 5 s; the CAN face passes the consumer heartbeat time).
-Every valid frame from the host calls `host_alive(t_s)`. When timeout_s have
-passed since the last one (expiry within (tick start, tick end] is handled in
-that tick, at its exact instant) COMMS_LOST is raised and, per
-`on_host_loss`, the pump stops ("stop", default) or keeps its last rate
-("keep"). `disarm_watchdog()` when the host hands back control properly.
+heartbeat configured and NMT operational): `arm_watchdog(timeout_s)`. The
+default, `watchdog_timeout_s` = 4 s, is the pump's own watchdog, the one the
+Asena face reports in COMMS_RESPONSE_MAX (a real GH answers 4000 ms); the
+CAN face always passes the consumer heartbeat time the host configured
+instead. The host's keep-alive calls `host_alive(t_s)` (Asena:
+`REMOTE_CTRL^ENABLED`; CANopen: its heartbeat). When timeout_s have passed
+since the last one (expiry within (tick start, tick end] is handled in that
+tick, at its exact instant) COMMS_LOST is raised and, per `on_host_loss`, the
+pump stops ("stop", default) or keeps its last rate ("keep").
+`disarm_watchdog()` when the host hands back control properly.
 
 Alarms: `alarms` is the latched set (raised and not yet acknowledged), which
 the faces report; `active_alarms` is the set of causes present now. A cause
@@ -245,7 +248,7 @@ class PumpConfig:
     occlusion_threshold_mmhg: int = 500
     near_empty_ml: float = 5.0
     near_empty_time_min: float = 5.0
-    watchdog_timeout_s: float = 5.0
+    watchdog_timeout_s: float = 4.0             # the pump's own (Asena COMMS_RESPONSE_MAX), as a real GH
     on_host_loss: str = "stop"
     accuracy_pct: float = 0.0
 

@@ -13,11 +13,12 @@ What it does, in the spec's terms:
   first one arms the pump model's communication watchdog (simulation time)
   and tells the rig `link.host_took_control()`; every later one feeds it
   (`host_alive`). `REMOTE_CFG` does not feed it (spec);
-- the watchdog: `watchdog_timeout_s` of simulation time, 10 s by default (not
-  the 4 s a real GH reports): in lockstep a controller acts once per BIS
-  sample and ASCII samples come every 5 s, so a keep-alive per cycle must fit
-  in it with a margin of one missed cycle. COMMS_RESPONSE_MAX reports the
-  value in use (`10000^ms`); build the face with 4.0 to mimic the real GH;
+- the watchdog: `watchdog_timeout_s` of simulation time, by default the pump
+  model's `config.watchdog_timeout_s`, 4 s as a real GH (scenario key
+  `pump.watchdog_ms`, `hil pump --watchdog-ms`); fed by the host's
+  REMOTE_CTRL keep-alive only, as on the real pump. COMMS_RESPONSE_MAX
+  reports the value in force (`4000^ms` by default), which a host reads at
+  start-up to pace its keep-alive;
 - when it expires the model raises COMMS_LOST (AL_COMTO) and stops (or keeps
   the rate, its `on_host_loss`); the face leaves remote control, so rate
   commands get NOT_REMOTE until the host takes remote control again, which
@@ -45,7 +46,6 @@ from protocol import asena as a
 from protocol.asena import AsenaAlarm, ErrorCode, InfState
 
 DEFAULT_SERIAL = "8002-51740"          # a real GH's serial number (key 3CC1)
-DEFAULT_WATCHDOG_S = 10.0              # simulation time; see the module docstring
 DEFAULT_DRUG = "PROPOFOL 1%"           # INF field 6: the drug library entry's name
 DEFAULT_SYRINGE_BRAND = "BD PLASTIPAK"  # as recorded from a real GH
 
@@ -81,10 +81,13 @@ class FaceCounters:
 
 class AsenaPumpFace:
     def __init__(self, port, pump: SyringePump, link=None, serial_number: str = DEFAULT_SERIAL,
-                 watchdog_timeout_s: float = DEFAULT_WATCHDOG_S, drug_name: str = DEFAULT_DRUG,
+                 watchdog_timeout_s: float | None = None, drug_name: str = DEFAULT_DRUG,
                  syringe_brand: str = DEFAULT_SYRINGE_BRAND):
-        if not (isinstance(watchdog_timeout_s, (int, float)) and 0 < watchdog_timeout_s < 1e6):
-            raise ValueError(f"AsenaPumpFace watchdog_timeout_s must be a number of seconds > 0, "
+        if watchdog_timeout_s is None:   # the pump's setting, so the rig configures it through PumpConfig
+            watchdog_timeout_s = pump.config.watchdog_timeout_s
+        if not (isinstance(watchdog_timeout_s, (int, float)) and not isinstance(watchdog_timeout_s, bool)
+                and 0 < watchdog_timeout_s < 1e6):
+            raise ValueError(f"AsenaPumpFace watchdog_timeout_s must be a number of seconds > 0 and < 1e6, "
                              f"got {watchdog_timeout_s!r}")
         if not serial_number:
             raise ValueError("AsenaPumpFace serial_number must be a non-empty text")

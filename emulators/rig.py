@@ -4,27 +4,34 @@ One process, one thread for the devices (the embedded CAN hub, when no bus
 is configured, is served by the same loop). Simulation time advances in ticks of
 Ts = 1 s. The order of a tick (see also ../shared/DESIGN.md, "Time"):
 
-0. the fault timeline (emulators/faults.py) starts and ends faults and lets
+0. the clock channel's Time(t_k) goes to every participant (before any device
+   output of the instant: see emulators/clock_server.py);
+1. the fault timeline (emulators/faults.py) starts and ends faults and lets
    out what its links held (a controller_kill holds the clock here while
    the session acts);
-1. the patient's state at t_k feeds the BIS monitor model;
-2. the BIS face publishes its sample for t_k (when due and asked for);
-3. CAN: SYNC (every tick) and TIME (at start and every TIME_PERIOD_TICKS),
+2. the patient's state at t_k feeds the BIS monitor model;
+3. the BIS face publishes its sample for t_k (when due and asked for);
+4. CAN: SYNC (every tick) and TIME (at start and every TIME_PERIOD_TICKS),
    then the CAN pump face sends its TPDO(s) and heartbeat;
-4. the window: the rig serves every port until the pump has the controller's
-   command for this cycle (CAN: the RPDO answering SYNC; Asena: INF_RATE set
-   after a BIS sample), or the window's wall-clock limit passes (lockstep), or
-   the wall clock reaches the next tick (realtime);
-5. the setpoint received in the window is in force over [t_k, t_k+1);
-6. the pump delivers, the trend row of t_k is taken, the patient steps.
+5. lockstep: Outputs (what was written to each participant), then the
+   barrier: the rig serves every port and the clock channel until every
+   participant is idle until after t_k and every channel is drained; a
+   participant's wake-up before t_k+1 is an instant of its own (Time, the
+   exchanges it starts, Outputs, barrier again). Realtime: the rig serves
+   until the wall clock reaches the next tick;
+6. the setpoint received in the tick is in force over [t_k, t_k+1);
+7. the pump delivers, the trend row of t_k is taken, the patient steps.
 
 The row of t_k is written by the first serve pass of tick k+1, once that tick's sample
 and frames are out (the controller works on them meanwhile), or at the end of the run;
 the hub's log lines of a pass likewise wait for the next pass's send.
 
 In lockstep the first tick waits until a controller has taken the pump (NMT
-operational or Asena remote control), so start-up times never enter the
-record, and the same seed and commands give the same record.
+operational or Asena remote control) and the barrier lets time move, so
+start-up times never enter the record, and the same seed and commands give the
+same record whatever the machine's load. A participant that stays connected but
+lets no time move for `hang_guard_s` of wall clock ends the run (HangGuard,
+naming it, the record complete up to that instant).
 """
 from __future__ import annotations
 
@@ -44,7 +51,8 @@ import can
 
 from emulators.bis_model import BisMonitorModel
 from emulators.canbus import CanHub
-from emulators.canbus_local import LocalCanBus, frame_sender
+from emulators.canbus_local import CountingBus, LocalCanBus, frame_sender
+from emulators.clock_server import ClockServer, HangGuard, RigChannel
 from emulators.disturbance import disturbance as disturbance_profile
 from emulators.faults import FaultTimeline, validate_schedule
 from emulators.patient import Patient
@@ -61,13 +69,13 @@ SIM_EPOCH = datetime.datetime(2026, 1, 1, 8, 0, 0)
 
 TS_S = 1.0
 TIME_PERIOD_TICKS = 60
+# Lockstep: how long one wait of the barrier may block before the hang guard is checked (wall s).
+HANG_CHECK_S = 0.5
 # A realtime window's last part is polled, not slept: epoll rounds a timeout up to whole
 # milliseconds, and waking an idle (virtual) CPU costs about as much again, so a tick that
 # slept to its deadline started ~1 ms late (hil bench). 2 ms of polling a tick is 0.2 % of
 # a core at speed 1.
 REALTIME_POLL_S = 0.002
-# Lockstep: once the host took control, the first tick waits for this much quiet (wall s).
-SETTLE_QUIET_S = 0.1
 CLOCKS = ("lockstep", "realtime")
 PUMP_FACES = ("can", "serial", "both", "none")
 BIS_MODES = ("binary", "ascii")
@@ -92,7 +100,7 @@ class RigConfig:
     bis_seed: int = 0
     clock: str = "lockstep"
     speed: float = 1.0
-    window_limit_s: float = 2.0
+    hang_guard_s: float = 60.0             # lockstep: wall s a participant may hold time still
     can: dict | None = None                # None: embed a loopback hub
     pump_node_id: int = pump_profile.DEFAULT_NODE_ID
     pump: PumpConfig = field(default_factory=PumpConfig)
@@ -127,8 +135,8 @@ class RigConfig:
             raise ValueError(f"duration must be a positive whole number of seconds, got {self.duration_s!r}")
         if not self.speed > 0:
             raise ValueError(f"speed must be positive, got {self.speed!r}")
-        if not self.window_limit_s > 0:
-            raise ValueError(f"window limit must be positive, got {self.window_limit_s!r}")
+        if not (isinstance(self.hang_guard_s, (int, float)) and self.hang_guard_s > 0):
+            raise ValueError(f"hang guard must be a positive number of wall seconds, got {self.hang_guard_s!r}")
         validate_schedule(self.events, self.pump.syringe_ml)  # FaultError (a ValueError) names the event
         if self.tick_log and self.record_dir is None:
             raise ValueError("the tick log needs a record folder (record_dir)")
@@ -264,9 +272,11 @@ class Rig:
         self._stopping = False
         self._in_control = False
         self._controlled_by: set[str] = set()   # which faces' hosts took the pump
-        self._command_seen = False
         self._selector = selectors.DefaultSelector()
-        self.stats = {"windows_timed_out": 0, "ticks": 0}
+        self.stats = {"ticks": 0, "instants": 0}
+        # the rig's end of each device channel, counted for the clock's barrier
+        self.channels: dict[str, RigChannel] = {}
+        self.clock_server: ClockServer | None = None
         self.record_dir = Path(config.record_dir) if config.record_dir else None
         if self.record_dir:
             self.record_dir.mkdir(parents=True, exist_ok=True)
@@ -283,7 +293,6 @@ class Rig:
 
     # -- RigLink: what faces tell the rig -------------------------------------------------
     def command_received(self) -> None:
-        self._command_seen = True
         if self.tick_log is not None:
             self.tick_log.command_received()
 
@@ -322,8 +331,9 @@ class Rig:
         capture = (lambda name: self.record_dir / f"{name}.bin") if self.record_dir else (lambda name: None)
         self.endpoints = {"clock": cfg.clock, "speed": cfg.speed}
         if cfg.bis_monitor:
-            bis_port = self.faults.wrap_port("bis", PtyPort(run_dir / "bis",
-                                                            capture_path=capture("bis-serial")))
+            bis_pty = PtyPort(run_dir / "bis", capture_path=capture("bis-serial"))
+            self.channels["bis"] = bis_pty.counts("bis")
+            bis_port = self.faults.wrap_port("bis", bis_pty)
             self.bis_face = BisMonitorFace(bis_port, self.bis_model, mode=cfg.bis_mode,
                                            ascii_period_s=cfg.bis_ascii_period_s, link=self.face_link("bis"))
             self.faces.append(self.bis_face)
@@ -333,8 +343,9 @@ class Rig:
                                   concentration_mg_ml=cfg.pump.concentration_mg_ml)
         if cfg.pump_face in ("serial", "both"):
             from emulators.pump_serial import AsenaPumpFace
-            pump_port = self.faults.wrap_port("pump", PtyPort(run_dir / "pump",
-                                                              capture_path=capture("pump-serial")))
+            pump_pty = PtyPort(run_dir / "pump", capture_path=capture("pump-serial"))
+            self.channels["pump"] = pump_pty.counts("pump")
+            pump_port = self.faults.wrap_port("pump", pump_pty)
             self.serial_face = AsenaPumpFace(pump_port, self.pump, link=self.face_link("pump-serial"))
             self.faces.append(self.serial_face)
             self.endpoints["pump_serial"] = str(run_dir / "pump")
@@ -350,7 +361,8 @@ class Rig:
                 can_config = dict(self.hub.can_config, tcp_tune=True)
                 self.bus = LocalCanBus(self.hub, name="rig")
             else:
-                self.bus = open_can(can_config)
+                self.bus = CountingBus(open_can(can_config))
+            self.channels["can"] = self.bus.counts
             self._tick_batch = TickBatch(self.bus)
             self._send_frame = frame_sender(self.bus)
             # the face gets the bus through the fault layer (its drop cable); SYNC/TIME do not
@@ -359,11 +371,20 @@ class Rig:
             self.faces.append(self.can_face)
             self.endpoints["can"] = can_config
         self.faults.bind_faces(bis=self.bis_face, pump=self.serial_face, can=self.can_face)
+        # the clock channel: first of the faces, so a participant's Open is read before the
+        # bytes it sends on the channel it opens
+        self.clock_server = ClockServer(run_dir / "clock.sock", mode=cfg.clock, speed=cfg.speed, tick_s=TS_S,
+                                        channels=self.channels, log=lambda kind, **f: self.event(kind, "clock", **f))
+        self.faces.insert(0, self.clock_server)
+        self.endpoints["clock"] = self.clock_server.path
         if cfg.control:
             control = self.faults.open_control()
             self.faces.append(control)     # a face: the selector wakes it, _serve answers it
             self.endpoints["control"] = control.address
         for face in self.faces:
+            if face is self.clock_server:
+                face.register(self._selector)     # its participants' sockets join as they connect
+                continue
             for fd in face.fds():
                 self._selector.register(fd, selectors.EVENT_READ, face)
         if cfg.endpoints_path:
@@ -414,36 +435,39 @@ class Rig:
     def _wait_for_control(self) -> None:
         while not self._in_control and not self._stopping:
             self._serve(0.05)
-        # The host's start-up frames that follow its taking control (canopen: a read-back of
-        # the status word after NMT start) are answered before tick 0, not interleaved with
-        # its frames as TCP reads happen to split them: the record stays the same run to run.
-        deadline = time.monotonic() + self.config.window_limit_s
-        while not self._stopping and time.monotonic() < deadline and self._serve(SETTLE_QUIET_S):
-            pass
+        # The host's start-up exchanges that follow its taking control (canopen: a read-back
+        # of the status word after NMT start) run to their end before tick 0: the barrier.
+        self._barrier(0.0, start=True)
 
     def run(self) -> None:
         cfg = self.config
-        if cfg.clock == "lockstep" and cfg.wait_for_control and cfg.pump_face != "none":
+        lockstep = cfg.clock == "lockstep"
+        server = self.clock_server
+        if lockstep and cfg.wait_for_control and cfg.pump_face != "none":
             self._wait_for_control()
         wall_start = time.monotonic()
+        failure = None
         try:
             for k in range(cfg.duration_s):
                 if self._stopping:
                     break
                 self.tick = k
                 self.t_s = k * TS_S
+                if server is not None:
+                    server.time(self.t_s)     # before any device output of the instant
                 self.faults.tick(self.t_s)   # faults start and end; held bytes and frames go out
                 if self.faults.waiting():    # controller_kill: the session acts, the clock waits
                     paused_s = time.monotonic()
                     while self.faults.waiting() and not self._stopping:
                         self._serve(0.05)
+                    if server is not None:
+                        server.time(self.t_s, newcomers_only=True)   # a restarted controller
                     if cfg.clock == "realtime":
                         wall_start += time.monotonic() - paused_s   # a pause is no lateness
                 if self.tick_log is not None:
                     self.tick_log.begin(k)
                 sample = self.faults.measured(self._patient_sample(k))
                 reading = self.bis_model.update(sample)
-                self._command_seen = False
                 publish_wall_s = time.time() if self.tick_log is not None else 0.0
                 sample_sent = self.bis_face.publish(self.t_s, reading) if self.bis_face else False
                 if sample_sent and self.tick_log is not None:
@@ -456,7 +480,12 @@ class Rig:
                         self.can_face.on_sync(self.t_s)  # the hub does not echo our own SYNC
                 if self.serial_face is not None:
                     self.serial_face.publish(self.t_s)
-                self._window(k, sample_sent, wall_start)
+                if lockstep:
+                    self._outputs_done()
+                    self._barrier((k + 1) * TS_S)
+                else:
+                    self._window(k, wall_start)
+                self.t_s = k * TS_S              # intra-tick instants are over: the tick's own time
                 if self.can_face is not None:
                     self.can_face.apply_pending(self.t_s)
                 delivered = self.pump.tick(self.t_s, TS_S)
@@ -475,11 +504,52 @@ class Rig:
                 self.stats["ticks"] += 1
                 if self.tick_log is not None:
                     self.tick_log.end()
+        except HangGuard as error:
+            failure = error
+            self.event("hang_guard", error=str(error), hang_guard_s=cfg.hang_guard_s)
+            raise
         finally:
             self._write_trend_row()
             self.faults.finish(self.t_s)
-            self.event("rig_end", ticks=self.stats["ticks"], windows_timed_out=self.stats["windows_timed_out"],
+            self.event("rig_end", ticks=self.stats["ticks"], instants=self.stats["instants"],
+                       ended_by="hang guard" if failure is not None else "run",
                        wall_s=round(time.monotonic() - wall_start, 3))
+
+    def _outputs_done(self) -> None:
+        """Lockstep: the instant's device outputs are out (the hub's queue sent): Outputs."""
+        if self.hub is not None:
+            self.hub.flush()
+        if self.clock_server is not None:
+            self.clock_server.outputs()
+
+    def _ports_idle(self) -> bool:
+        """No byte of the rig's waits in a port for a slow reader."""
+        return not any(getattr(face, "pending_bytes", 0) for face in self.faults.ports.values())
+
+    def _barrier(self, t_next_s: float, start: bool = False) -> None:
+        """Lockstep: serve until the clock may move to t_next_s: every participant idle until
+        after now and every channel drained. A participant's wake-up before t_next_s is an
+        instant of its own (Time, its exchanges, Outputs). `start`: before tick 0 (no wake-up
+        there: a participant's first instant is tick 0)."""
+        server = self.clock_server
+        served = False
+        while not self._stopping:
+            if served and server.ready(self.t_s) and self._ports_idle():
+                wake_s = server.next_wake_s()
+                if start or wake_s >= t_next_s - 1e-9:
+                    return
+                self.t_s = wake_s
+                self.stats["instants"] += 1
+                server.time(wake_s)
+                self._outputs_done()
+                continue
+            if self._serve(0 if not served else HANG_CHECK_S):
+                server.progressed()
+            elif served and server.quiet_wall_s() > self.config.hang_guard_s:
+                who = server.blocking(self.t_s) or ["the rig's own ports (bytes pending)"]
+                raise HangGuard(f"lockstep hang guard: no progress for {self.config.hang_guard_s:g} s of "
+                                f"wall clock at t = {self.t_s:g} s; waiting for " + "; ".join(who))
+            served = True
 
     def _patient_sample(self, k: int):
         sample = self.patient.sample()
@@ -489,30 +559,14 @@ class Rig:
             sample = replace(sample, bis_true=bis, bis_measured=bis)
         return sample
 
-    def _window(self, k: int, sample_sent: bool, wall_start: float) -> None:
-        cfg = self.config
-        if cfg.clock == "realtime":
-            deadline = wall_start + (k + 1) * TS_S / cfg.speed
-            while not self._stopping:
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    break
-                self._serve(left - REALTIME_POLL_S if left > REALTIME_POLL_S else 0)
-            return
-        # The CAN host answers every SYNC; the Asena host answers every BIS sample.
-        awaited = "pump-can" in self._controlled_by or (sample_sent and "pump-serial" in self._controlled_by)
-        if not awaited or not self._in_control:
-            self._serve(0)
-            return
-        deadline = time.monotonic() + cfg.window_limit_s
-        while not self._command_seen and not self._stopping:
+    def _window(self, k: int, wall_start: float) -> None:
+        """Realtime: serve until the wall clock reaches the next tick."""
+        deadline = wall_start + (k + 1) * TS_S / self.config.speed
+        while not self._stopping:
             left = deadline - time.monotonic()
             if left <= 0:
-                self.stats["windows_timed_out"] += 1
-                if self.stats["windows_timed_out"] in (1, 10, 100, 1000):
-                    self.event("window_timeout", count=self.stats["windows_timed_out"])
                 break
-            self._serve(left)
+            self._serve(left - REALTIME_POLL_S if left > REALTIME_POLL_S else 0)
 
     def _hold_trend_row(self, sample, reading, rate_mg_min: float) -> None:
         """The tick's trend row, as the state is now; written by the next serve pass (or at the
@@ -537,6 +591,8 @@ class Rig:
             self.bus.shutdown()
         if self.hub is not None:
             self.hub.stop()
+        if self.clock_server is not None:
+            self.clock_server.close()
         if self.trend is not None:
             self.trend.close()
         if self.tick_log is not None:

@@ -150,7 +150,7 @@ SERIAL_BREAKS = [
     ("ASENA-3.6", KeepsRemote, "expected ERROR^INF_RATE^NOT_REMOTE"),
     ("ASENA-4.1", when(("INST_SERIALNO",), lambda f: f.append("X")), "^X|"),
     ("ASENA-4.2", when(("COMMS_PROTOCOL",), _set(1, "Asena Rev 2.1.4")), "expected COMMS_PROTOCOL^Asena Rev 2.1.5"),
-    ("ASENA-4.3", when(("COMMS_RESPONSE_MAX",), _set(2, "s")), "COMMS_RESPONSE_MAX^10000^s|"),
+    ("ASENA-4.3", when(("COMMS_RESPONSE_MAX",), _set(2, "s")), "COMMS_RESPONSE_MAX^4000^s|"),
     ("ASENA-4.4", when(("REMOTE_CTRL", "ENABLED"), _set(2, "KEY1")), "ENABLED^KEY1"),
     ("ASENA-4.5", when(("REMOTE_CFG", "ENABLED"), lambda f: f.pop()), "^PERMIT^0|"),
     ("ASENA-4.6", when(("INF_RATE",), _set(2, "ml/hr")), "ml/hr"),

@@ -43,7 +43,7 @@ FLOOD_BYTES = 1 << 20            # 1 MiB of random bytes per serial flood
 WARM_UP_BYTES = 64 << 10         # some garbage first, so one-time allocations are not counted
 CAN_FLOOD_FRAMES = 100_000
 BIS_SPEED = 50                   # simulated seconds per wall second: a sample every 20 ms
-PUMP_SPEED = 2                   # the Asena watchdog (10 s simulated) stays 5 s of wall time
+PUMP_SPEED = 2                   # the Asena watchdog (4 s simulated) stays 2 s of wall time
 STALL_SPEED = 200                # the never-reading test: 28 KB/s of frames to refuse
 
 # Memory bounds (KiB), justified in the tests' docstrings.

@@ -41,7 +41,8 @@ def refused(code, op, *args):
     ("line_resistance_mmhg_per_ml_h", 0), ("line_compliance_ml_per_mmhg", math.inf),
     ("occlusion_threshold_mmhg", 475), ("occlusion_threshold_mmhg", 950),
     ("near_empty_ml", -1), ("near_empty_time_min", math.nan),
-    ("watchdog_timeout_s", 0), ("on_host_loss", "continue"),
+    ("watchdog_timeout_s", 0), ("watchdog_timeout_s", True), ("watchdog_timeout_s", math.inf),
+    ("on_host_loss", "continue"),
     ("accuracy_pct", 6.0), ("accuracy_pct", 0.005),
 ])
 def test_config_mistakes_name_the_field(field, value):
@@ -329,16 +330,16 @@ def test_watchdog_is_off_until_armed():
 
 def test_watchdog_stop_alarms_stops_refuses_then_acknowledges_once_host_is_back():
     pump = SyringePump()
-    pump.arm_watchdog()            # default 5 s
+    pump.arm_watchdog()            # default 4 s, the Asena face's (as a real GH)
     pump.set_rate(36.0)
     pump.start()
     ticks = run(pump, 10, alive=True)   # last frame at t = 9
     assert not any(t.alarms_raised for t in ticks)
     ticks = run(pump, 10)
     raised_at = [pump.t_s - 10 + i + 1 for i, t in enumerate(ticks) if Alarm.COMMS_LOST in t.alarms_raised]
-    assert raised_at == [14.0]     # 5 s of simulation time after the frame at 9
+    assert raised_at == [13.0]     # 4 s of simulation time after the frame at 9
     assert not pump.running
-    assert pump.infused_ml == pytest.approx(36.0 * 14 / 3600, abs=1e-12)   # delivered up to 14 s
+    assert pump.infused_ml == pytest.approx(36.0 * 13 / 3600, abs=1e-12)   # delivered up to 13 s
     refused(RefusalCode.ALARM_ACTIVE, pump.set_rate, 20.0)
     assert pump.acknowledge_alarms() == frozenset()     # host still away
     pump.host_alive(pump.t_s)

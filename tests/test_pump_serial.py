@@ -193,8 +193,8 @@ def test_remote_control_needs_the_right_key_then_rate_is_set_and_delivered(make_
     assert rig.link.commands[-1][0] == 12.5
     assert host.ask("INF_RATE") == a.RateReply(12.5)
     assert host.ask("INF_START") == a.InfStartReply()
-    for _ in range(4):                                            # keep-alive every 9 s
-        rig.advance(9)
+    for _ in range(12):                                           # keep-alive every 3 s (< 4 s)
+        rig.advance(3)
         assert host.ask(f"REMOTE_CTRL^ENABLED^{KEY}") == a.RemoteCtrlReply(True)
     assert host.ask("INF_VI") == a.VolumeInfusedReply(0.125)    # 12.5 ml/h for 36 s
     status = host.ask("INF")
@@ -212,12 +212,26 @@ def test_start_up_queries(make_rig, host_on):
     rig = make_rig(PumpConfig(syringe_ml=20, concentration_mg_ml=20.0))
     host = host_on(rig)
     assert host.ask("COMMS_PROTOCOL") == a.CommsProtocolReply("Asena Rev 2.1.5")
-    assert host.ask("COMMS_RESPONSE_MAX") == a.CommsResponseMaxReply(10000)   # the rig's watchdog
+    assert host.ask("COMMS_RESPONSE_MAX") == a.CommsResponseMaxReply(4000)    # as a real GH
     assert host.ask("SYRINGE_STATUS") == a.SyringeStatusReply("BD PLASTIPAK", 20, "CONF")
     assert host.ask("INF_RATE_MAX_SYRINGE") == a.RateMaxSyringeReply(600.0)
     assert host.ask("INF_CONC") == a.ConcentrationReply(20.0)
     assert host.ask(f"REMOTE_CFG^ENABLED^{KEY}") == a.RemoteCfgReply(True)
     assert not rig.link.in_control          # REMOTE_CFG is not remote control
+
+
+def test_the_watchdog_is_the_pumps_setting_unless_the_face_is_given_one(make_rig, host_on, tmp_path):
+    configured = make_rig(PumpConfig(watchdog_timeout_s=2.5))          # what the rig and a scenario set
+    assert host_on(configured).ask("COMMS_RESPONSE_MAX") == a.CommsResponseMaxReply(2500)
+    given = make_rig(PumpConfig(watchdog_timeout_s=2.5), watchdog_timeout_s=6.0)   # the face's own wins
+    assert host_on(given).ask("COMMS_RESPONSE_MAX") == a.CommsResponseMaxReply(6000)
+    port = PtyPort(tmp_path / "bad")
+    for bad in (0, -1.0, True, "4"):
+        with pytest.raises(ValueError, match="AsenaPumpFace watchdog_timeout_s must be"):
+            AsenaPumpFace(port, SyringePump(), watchdog_timeout_s=bad)
+    port.close()
+    with pytest.raises(ValueError, match="PumpConfig.watchdog_timeout_s must be"):
+        PumpConfig(watchdog_timeout_s=0)
 
 
 def test_refusals_are_answered_never_clamped_and_the_next_frame_still_served(make_rig, host_on):
@@ -250,20 +264,32 @@ def test_refusals_are_answered_never_clamped_and_the_next_frame_still_served(mak
                                   "UNKNOWN_COMMAND": 1}
 
 
-@pytest.mark.parametrize("on_host_loss", ["stop", "keep"])
-def test_keep_alive_watchdog_runs_in_simulation_time(make_rig, host_on, on_host_loss):
-    rig = make_rig(PumpConfig(on_host_loss=on_host_loss))
+@pytest.mark.parametrize("on_host_loss, watchdog_s, watchdog_ms, quiet_s", [
+    ("stop", None, 4000, 3),      # the default, as a real GH: 3 s is short of it, 4 s is not
+    ("keep", None, 4000, 3),
+    ("stop", 2.5, 2500, 2),       # configured in the pump model: expires inside the third 1 s tick
+])
+def test_keep_alive_watchdog_runs_in_simulation_time(make_rig, host_on, on_host_loss, watchdog_s, watchdog_ms,
+                                                     quiet_s):
+    """The watchdog COMMS_RESPONSE_MAX reports is the one that fires, counted in simulation
+    time from the last REMOTE_CTRL keep-alive (queries do not feed it)."""
+    config = PumpConfig(on_host_loss=on_host_loss)
+    if watchdog_s is not None:
+        config = PumpConfig(on_host_loss=on_host_loss, watchdog_timeout_s=watchdog_s)
+    rig = make_rig(config)
     host = host_on(rig)
+    assert host.ask("COMMS_RESPONSE_MAX") == a.CommsResponseMaxReply(watchdog_ms)
     host.ask(f"REMOTE_CTRL^ENABLED^{KEY}")
     host.ask("INF_RATE^60^ml/h")
     host.ask("INF_START")
-    rig.advance(9)
-    assert host.ask(f"REMOTE_CTRL^ENABLED^{KEY}") == a.RemoteCtrlReply(True)   # fed at t = 9 s
-    rig.advance(9)
-    assert host.ask("ALARM") == a.AlarmReply()                    # 9 s < 10 s since the last one
+    rig.advance(quiet_s)
+    assert host.ask(f"REMOTE_CTRL^ENABLED^{KEY}") == a.RemoteCtrlReply(True)   # fed at t = quiet_s
+    for _ in range(quiet_s):
+        rig.advance(1)
+        assert host.ask("ALARM") == a.AlarmReply()                # still short of the watchdog
     time.sleep(0.3)                                               # wall-clock time does not count
     assert host.ask("ALARM") == a.AlarmReply()
-    rig.advance(1)                                                # 10 s: expired
+    rig.advance(1)                                                # past the watchdog: expired
     assert host.ask("ALARM") == a.AlarmReply.for_alarm(AsenaAlarm.COMMS_LOST)
     status = host.ask("INF")
     assert status.alarm_active
@@ -314,8 +340,8 @@ def test_retaking_remote_control_does_not_acknowledge_an_ended_occlusion(make_ri
     host.ask("INF_RATE^100^ml/h")
     host.ask("INF_START")
     rig.pump.set_occlusion(True)
-    for _ in range(5):                       # occlusion (about 18 s at 100 ml/h)
-        rig.advance(5)
+    for _ in range(25):                      # occlusion (about 18 s at 100 ml/h), host alive
+        rig.advance(1)
         host.ask(f"REMOTE_CTRL^ENABLED^{KEY}")
     rig.advance(10)                          # then the host goes quiet: AL_COMTO
     rig.pump.set_occlusion(False)            # and the occlusion ends
@@ -334,7 +360,7 @@ def test_client_connects_cycles_and_reads(make_rig):
     info = client.connect()
     assert (info.serial, info.key, info.concentration_mg_ml, info.concentration_source) == (
         DEFAULT_SERIAL, KEY, 10.0, "pump")
-    assert (info.rate_max_ml_h, info.syringe.size_ml, info.response_max_ms) == (1200.0, 50, 10000)
+    assert (info.rate_max_ml_h, info.syringe.size_ml, info.response_max_ms) == (1200.0, 50, 4000)
     assert rig.link.in_control and not rig.link.commands        # no rate command yet
 
     result = client.cycle(20.0)
@@ -346,8 +372,8 @@ def test_client_connects_cycles_and_reads(make_rig):
     assert frames == rig.face.counters()["frames"]                # the rate command came last
     assert client.cycle(20.0).started is False                    # already infusing
 
-    for _ in range(6):                                            # a cycle per 5 s BIS sample
-        rig.advance(5)
+    for _ in range(30):                                           # a cycle per 1 s BIS sample
+        rig.advance(1)
         assert client.cycle(20.0).ok
     assert client.volume_infused_ml() == 1.0                      # 120 ml/h for 30 s
     status = client.status()

@@ -9,6 +9,7 @@ from hypothesis import given, settings, strategies as st
 
 from emulators.patient import table_patient, virtual_patients
 from tools.cli import main
+from tools.rig_setup import pump_config, rig_config
 from tools.scenario import (EVENT_KINDS, ScenarioError, builtin_scenarios, derive_seed,
                             load_scenario, parse_scenario, scenario_to_toml)
 
@@ -69,6 +70,17 @@ def test_builtins_say_what_their_names_say():
     assert fault.events[0].expect.within_s > 0 and fault.events[0].end_s > fault.events[0].t_s
 
 
+def test_the_pump_watchdog_defaults_to_a_real_gh_and_reaches_the_pump_model():
+    assert parse("").pump.watchdog_ms == 4000
+    assert pump_config(parse("")).watchdog_timeout_s == 4.0
+    scenario = parse('[pump]\nface = "serial"\nwatchdog_ms = 2500\n')
+    assert scenario.pump.watchdog_ms == 2500
+    assert "watchdog_ms = 2500" in scenario_to_toml(scenario)                 # the as-run file says it
+    assert parse_scenario(scenario_to_toml(scenario)) == scenario
+    assert pump_config(scenario).watchdog_timeout_s == 2.5                    # what the rig's pump gets
+    assert rig_config(scenario).pump.watchdog_timeout_s == 2.5
+
+
 def test_a_file_path_loads_and_its_name_defaults_to_the_file_name(tmp_path):
     path = tmp_path / "my-run.toml"
     path.write_text('phase = "surgery"\nmaintenance_s = 60\n[pump]\nface = "serial"\n')
@@ -92,6 +104,11 @@ def test_unknown_name_and_missing_file_are_refused_naming_them(tmp_path):
     ("[pump]\nfaces = \"can\"", "pump.faces", "face"),
     ("[pump]\nsyringe_ml = 45", "pump.syringe_ml", "5, 10, 20, 30, 50"),
     ("[pump]\non_host_loss = \"pause\"", "pump.on_host_loss", '"stop", "keep"'),
+    ("[pump]\nwatchdog_ms = 99", "pump.watchdog_ms", "integer from 100 to 60000"),
+    ("[pump]\nwatchdog_ms = 60001", "pump.watchdog_ms", "integer from 100 to 60000"),
+    ("[pump]\nwatchdog_ms = 2500.0", "pump.watchdog_ms", "integer from 100 to 60000"),   # ms, whole
+    ("[pump]\nwatchdog_ms = 2.5", "pump.watchdog_ms", "integer from 100 to 60000"),      # seconds?
+    ("[pump]\nwatchdog_ms = true", "pump.watchdog_ms", "integer from 100 to 60000"),
     ("[bis]\nmode = \"hex\"", "bis.mode", '"binary", "ascii"'),
     ("[bis]\nascii_period_s = 2", "bis.ascii_period_s", "1, 5"),
     ("[clock]\nmode = \"realtime\"\nspeed = 0", "clock.speed", "> 0"),

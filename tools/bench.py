@@ -305,7 +305,7 @@ def run_processes(scenario, out_dir: Path, rig_args: tuple = (), wall_limit_s: f
     while it runs (ru_maxrss from wait4 would count this process's RSS at the fork:
     Linux keeps the pre-exec memory's high-water mark); CPU: os.wait4's rusage."""
     from tools.scenario import scenario_to_toml
-    from tools.session import STARTUP_LIMIT_S, controller_command, rig_command
+    from tools.session import controller_command, rig_command, session_wall_limit_s
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     for stale in ("trend.csv", "events.jsonl", "controller.jsonl", "can.log", "ticks.csv"):
@@ -315,8 +315,7 @@ def run_processes(scenario, out_dir: Path, rig_args: tuple = (), wall_limit_s: f
     run_dir = Path(tempfile.mkdtemp(prefix="hil-bench-"))
     endpoints = run_dir / "endpoints.json"
     if wall_limit_s is None:
-        wall_limit_s = STARTUP_LIMIT_S + scenario.duration_s * (
-            scenario.clock.window_limit_s if scenario.clock.mode == "lockstep" else 1.0 / scenario.clock.speed)
+        wall_limit_s = session_wall_limit_s(scenario)
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     commands = {"rig": [*prefix, *rig_command(scenario, scenario_path, out_dir, endpoints, run_dir), *rig_args],
                 "controller": [*prefix, *controller_command(scenario, endpoints, out_dir / "controller.jsonl")]}

@@ -27,6 +27,7 @@ from controller.algorithms import ALGORITHMS, make_algorithm, settings_fields
 from controller.loop import ControlLog, ControlLoop, LoopSettings
 from controller.supervisor import Supervisor, SupervisorSettings, supervisor_settings_fields
 from protocol import pump_profile
+from protocol.clock import ClockError, join_clock
 from tools.usage import UsageError
 
 PUMPS = ("can", "serial")
@@ -138,26 +139,27 @@ def check_endpoints(endpoints: dict, pump: str | None, path: str) -> dict:
         if not isinstance(port, str) or not port:
             bad("pump_serial", f"must name the pump's serial port for --pump serial, got {port!r}")
         out["pump_serial"] = port
-    speed = endpoints.get("speed", 1.0)
-    if isinstance(speed, bool) or not isinstance(speed, (int, float)) or not math.isfinite(speed) or speed <= 0:
-        bad("speed", f"must be a number > 0, got {speed!r}")
-    out["speed"] = float(speed)
+    clock = endpoints.get("clock")
+    if clock is not None and (not isinstance(clock, str) or not clock):
+        bad("clock", f"must name the rig's clock socket (or be absent: the wall clock), got {clock!r}")
+    out["clock"] = clock
     return out
 
 
 # --- running ---------------------------------------------------------------------------
 
-def _open_clients(config: dict):
-    """The drivers, from the checked endpoints. Raises on a device that cannot be opened."""
+def _open_clients(config: dict, clock):
+    """The drivers, from the checked endpoints, on `clock`. Raises on a device that cannot
+    be opened."""
     from controller.bis_client import BisClient
-    bis = BisClient(config["bis"], mode=config["bis_mode"])
+    bis = BisClient(config["bis"], mode=config["bis_mode"], clock=clock)
     try:
         if config["pump"] == "can":
             from controller.pump_can_client import CanopenPumpClient
-            pump = CanopenPumpClient(config["can"], config["pump_node_id"], config["pump_eds"])
+            pump = CanopenPumpClient(config["can"], config["pump_node_id"], config["pump_eds"], clock=clock)
         else:
             from controller.pump_serial_client import AsenaPumpClient
-            pump = AsenaPumpClient(config["pump_serial"])
+            pump = AsenaPumpClient(config["pump_serial"], clock=clock)
     except BaseException:
         bis.close()
         raise
@@ -184,13 +186,20 @@ def run(args) -> int:
         raise UsageError(f"--log: cannot open {args.log}: {error.strerror or error}") from None
     try:
         try:
-            bis, pump = _open_clients(config)
+            clock = join_clock(config["clock"], name="controller")
+        except ClockError as error:
+            log.write("error", None, error=f"joining the clock: {error}")
+            print(f"hil controller: error: {error}", file=sys.stderr)
+            return 1
+        try:
+            bis, pump = _open_clients(config, clock)
         except Exception as error:   # a port or bus that cannot be opened: one line, exit 1
             log.write("error", None, error=f"opening the devices: {error}")
             print(f"hil controller: error: cannot open the devices: {error}", file=sys.stderr)
+            clock.close()
             return 1
         loop = ControlLoop(bis, pump, algorithm, supervisor, log, settings=settings,
-                           endpoints_path=args.endpoints, speed=config["speed"])
+                           endpoints_path=args.endpoints, clock=clock)
         loop.install_signal_handlers()
         try:
             reason = loop.run()

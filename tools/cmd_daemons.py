@@ -15,6 +15,7 @@ from emulators.rig import CLOCKS, Rig, RigConfig
 from tools.cmd_patient import read_rates
 from tools.cmd_rig import can_option
 from tools.records import read_trend
+from tools.scenario import DEFAULT_WATCHDOG_MS, WATCHDOG_MS_RANGE
 from tools.usage import UsageError
 
 FOREVER_S = 10**9  # a daemon runs until it is stopped
@@ -38,6 +39,11 @@ def register(subparsers) -> None:
     pump.add_argument("--concentration", type=float, default=10.0, metavar="MG_PER_ML")
     pump.add_argument("--syringe", type=int, default=50, metavar="ML")
     pump.add_argument("--on-host-loss", choices=("stop", "keep"), default="stop")
+    pump.add_argument("--watchdog-ms", type=int, default=DEFAULT_WATCHDOG_MS, metavar="MS",
+                      help="Asena face: the remote-control watchdog, simulation ms without a REMOTE_CTRL "
+                           "keep-alive before AL_COMTO, reported by COMMS_RESPONSE_MAX; "
+                           f"{WATCHDOG_MS_RANGE[0]}..{WATCHDOG_MS_RANGE[1]} (default {DEFAULT_WATCHDOG_MS}, "
+                           "as a real GH). On CAN the host sets it (consumer heartbeat time)")
     _common(pump)
     pump.set_defaults(func=run_pump)
 
@@ -78,9 +84,13 @@ def _paths(args) -> dict:
 
 def run_pump(args) -> int:
     can = can_option(args.can)
+    low_ms, high_ms = WATCHDOG_MS_RANGE
+    if not low_ms <= args.watchdog_ms <= high_ms:
+        raise UsageError(f"--watchdog-ms must be an integer from {low_ms} to {high_ms} (ms), "
+                         f"got {args.watchdog_ms}")
     try:
         pump = PumpConfig(concentration_mg_ml=args.concentration, syringe_ml=args.syringe,
-                          on_host_loss=args.on_host_loss)
+                          on_host_loss=args.on_host_loss, watchdog_timeout_s=args.watchdog_ms / 1000)
         extra = {"pump_node_id": args.node_id} if args.node_id is not None else {}
         config = RigConfig(patient=table_patient(NOMINAL_PATIENT), pump_face=args.face, pump=pump, can=can,
                            bis_monitor=False, **extra, **_paths(args))

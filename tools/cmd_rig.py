@@ -1,11 +1,13 @@
 """`hil rig`: the patient and both device emulators under one clock."""
 from __future__ import annotations
 
+import argparse
 import json
 import logging
 import sys
 from pathlib import Path
 
+from emulators.clock_server import HangGuard
 from emulators.rig import BIS_MODES, CLOCKS, PUMP_FACES, Rig
 from tools.rig_setup import rig_config
 from tools.scenario import ScenarioError, load_scenario
@@ -23,8 +25,10 @@ def register(subparsers) -> None:
     p.add_argument("--duration", type=int, metavar="SECONDS", help="simulation time, then the rig ends")
     p.add_argument("--clock", choices=CLOCKS)
     p.add_argument("--speed", type=float, help="realtime: simulated seconds per wall second")
-    p.add_argument("--window-limit", type=float, metavar="SECONDS",
-                   help="lockstep: wall-clock limit of a tick's window")
+    p.add_argument("--window-limit", type=float, metavar="SECONDS", help=argparse.SUPPRESS)
+    p.add_argument("--hang-guard", type=float, metavar="SECONDS",
+                   help="lockstep: end the run when a participant lets no time move for this long "
+                        "(wall clock, default 60)")
     p.add_argument("--pump", choices=PUMP_FACES, default="both", help="the pump's wire face (default both)")
     p.add_argument("--bis-mode", choices=BIS_MODES)
     p.add_argument("--bis-processing", choices=("ideal", "realistic"))
@@ -57,8 +61,12 @@ def run(args) -> int:
         scenario = load_scenario(args.scenario)
     except ScenarioError as error:
         raise UsageError(str(error)) from None
+    if args.window_limit is not None:
+        raise UsageError("--window-limit is gone: lockstep is a time-advance barrier now (time moves when "
+                         "every participant is idle and every channel drained); a stalled participant "
+                         "is caught by --hang-guard SECONDS (wall clock, default 60)")
     overrides = dict(duration_s=args.duration, clock=args.clock, speed=args.speed,
-                     window_limit_s=args.window_limit, pump_face=args.pump, bis_mode=args.bis_mode,
+                     hang_guard_s=args.hang_guard, pump_face=args.pump, bis_mode=args.bis_mode,
                      bis_processing=args.bis_processing)
     if args.patient is not None:
         from emulators.patient import table_patient
@@ -92,8 +100,11 @@ def run(args) -> int:
         print(f"rig: {config.clock} clock, patient {config.patient_label}, {config.duration_s} s; "
               f"endpoints: {json.dumps(endpoints)}", file=sys.stderr, flush=True)
         rig.run()
+    except HangGuard as error:
+        print(f"rig: error: {error}", file=sys.stderr)
+        return 1
     finally:
         rig.close()
-    print(f"rig: ended after {rig.stats['ticks']} ticks "
-          f"({rig.stats['windows_timed_out']} windows timed out)", file=sys.stderr)
+    print(f"rig: ended after {rig.stats['ticks']} ticks ({rig.stats['instants']} instants within ticks)",
+          file=sys.stderr)
     return 0

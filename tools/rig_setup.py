@@ -12,6 +12,7 @@ def pump_config(scenario: Scenario) -> PumpConfig:
     spec = scenario.pump
     return PumpConfig(concentration_mg_ml=spec.concentration_mg_ml, syringe_ml=int(spec.syringe_ml),
                       initial_volume_ml=spec.fill_ml, on_host_loss=spec.on_host_loss,
+                      watchdog_timeout_s=spec.watchdog_ms / 1000,
                       rate_step_ml_h=spec.rate_resolution_ml_h, startup_lag=spec.startup_delay)
 
 
@@ -37,7 +38,7 @@ def rig_config(scenario: Scenario, record_dir: Path | None = None, endpoints_pat
         bis_seed=scenario.noise.seed,
         clock=scenario.clock.mode,
         speed=scenario.clock.speed,
-        window_limit_s=scenario.clock.window_limit_s,
+        hang_guard_s=scenario.clock.hang_guard_s,
         can=can,
         pump=pump_config(scenario),
         swap_below_ml=scenario.pump.swap_below_ml or None,

@@ -38,6 +38,11 @@ PHASES = ("induction", "maintenance", "surgery")
 ALGORITHM_NAMES = ("amcnfc", "pid", "event-pid")
 PUMP_FACES = ("can", "serial")
 HOST_LOSS = ("stop", "keep")
+# The Asena pump's watchdog (COMMS_RESPONSE_MAX), ms. 4000 is what a real GH answers; the
+# range is a guard against a unit slip (seconds written as ms, or ms as seconds), not a
+# device limit.
+WATCHDOG_MS_RANGE = (100, 60000)
+DEFAULT_WATCHDOG_MS = 4000
 BIS_MODES = ("binary", "ascii")
 BIS_PROCESSING = ("ideal", "realistic")
 ASCII_PERIODS_S = (1.0, 5.0)
@@ -167,6 +172,7 @@ class PumpSpec:
     syringe_ml: float = 50.0
     fill_ml: float = 50.0               # volume in the syringe at the start
     on_host_loss: str = "stop"
+    watchdog_ms: int = DEFAULT_WATCHDOG_MS  # Asena face only (on CAN the host sets it: heartbeat time)
     rate_resolution_ml_h: float = 0.1   # the pump's quantization of a set rate
     startup_delay: bool = False         # syringe compliance delay at start and rate changes
     swap_below_ml: float = 5.0          # a nurse swaps in a full syringe below this (0: never)
@@ -183,7 +189,7 @@ class BisSpec:
 class ClockSpec:
     mode: str = "lockstep"
     speed: float = 1.0           # realtime only: simulated seconds per wall-clock second
-    window_limit_s: float = 2.0  # lockstep only: wall-clock limit of one tick's window
+    hang_guard_s: float = 60.0   # lockstep only: wall s a participant may hold time still
 
 
 @dataclass(frozen=True)
@@ -646,6 +652,7 @@ def _read_pump(table: _Table | None) -> PumpSpec:
     fill = table.number("fill_ml", float(syringe), 0.0, float(syringe))
     spec = PumpSpec(face=face, concentration_mg_ml=concentration, syringe_ml=float(syringe),
                     fill_ml=fill, on_host_loss=table.choice("on_host_loss", HOST_LOSS, "stop"),
+                    watchdog_ms=table.integer("watchdog_ms", DEFAULT_WATCHDOG_MS, *WATCHDOG_MS_RANGE),
                     rate_resolution_ml_h=table.number("rate_resolution_ml_h", 0.1, 0.0, 10.0,
                                                       low_open=True),
                     startup_delay=table.boolean("startup_delay", False),
@@ -664,17 +671,24 @@ def _read_bis(table: _Table | None) -> BisSpec:
     return spec
 
 
+WINDOW_LIMIT_GONE = ("is gone: lockstep is a time-advance barrier now (time moves when every participant "
+                     "is idle and every channel drained; no wall-clock window decides anything); a "
+                     "participant that stalls is caught by clock.hang_guard_s (wall s, default 60)")
+
+
 def _read_clock(table: _Table | None) -> ClockSpec:
     if table is None:
         return ClockSpec()
     mode = table.choice("mode", CLOCK_MODES, "lockstep")
     if mode == "lockstep":
         table.refuse("speed", 'applies to mode = "realtime" only (lockstep runs as fast as it can)')
-        spec = ClockSpec(mode=mode, window_limit_s=table.number("window_limit_s", 2.0, 0.0, 600.0,
-                                                                low_open=True))
+        table.refuse("window_limit_s", WINDOW_LIMIT_GONE)
+        spec = ClockSpec(mode=mode, hang_guard_s=table.number("hang_guard_s", 60.0, 0.0, 3600.0,
+                                                              low_open=True))
     else:
-        table.refuse("window_limit_s", 'applies to mode = "lockstep" only (in realtime a window '
-                                       'ends at the next tick)')
+        table.refuse("window_limit_s", WINDOW_LIMIT_GONE)
+        table.refuse("hang_guard_s", 'applies to mode = "lockstep" only (in realtime time follows '
+                                     'the wall clock)')
         spec = ClockSpec(mode=mode, speed=table.number("speed", 1.0, 0.0, 1000.0, low_open=True))
     table.done()
     return spec
@@ -826,7 +840,7 @@ def scenario_to_toml(scenario: Scenario) -> str:
     out.append("\n[clock]")
     c = s.clock
     _write_pairs(out, [("mode", c.mode), ("speed", c.speed) if c.mode == "realtime"
-                       else ("window_limit_s", c.window_limit_s)])
+                       else ("hang_guard_s", c.hang_guard_s)])
     for event in s.events:
         out.append("\n[[events]]")
         pairs = [("t_s", event.t_s), ("kind", event.kind), *event.params]

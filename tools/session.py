@@ -45,6 +45,15 @@ class SessionResult:
         return self.status == "completed"
 
 
+def session_wall_limit_s(scenario: Scenario) -> float:
+    """How long a session may take before it is stopped as hung. Lockstep: the rig's own
+    hang guard ends a stall first (and names who stalled); this only catches a rig that
+    hangs itself (at 10 simulated s per wall s, a hundredth of the usual speed)."""
+    if scenario.clock.mode == "lockstep":
+        return STARTUP_LIMIT_S + 2 * scenario.clock.hang_guard_s + scenario.duration_s * 0.1
+    return STARTUP_LIMIT_S + scenario.duration_s / scenario.clock.speed
+
+
 def controller_command(scenario: Scenario, endpoints: Path, log_path: Path) -> list[str]:
     command = [sys.executable, "-m", "tools.cli", "controller", "--endpoints", str(endpoints),
                "--algorithm", scenario.algorithm.name, "--pump", scenario.pump.face,
@@ -201,9 +210,7 @@ def run_session(scenario: Scenario, out_dir: Path, wall_limit_s: float | None = 
     scenario_path = out_dir / "scenario.toml"
     scenario_path.write_text(scenario_to_toml(scenario))
     if wall_limit_s is None:
-        wall_limit_s = STARTUP_LIMIT_S + scenario.duration_s * (scenario.clock.window_limit_s
-                                                                if scenario.clock.mode == "lockstep"
-                                                                else 1.0 / scenario.clock.speed)
+        wall_limit_s = session_wall_limit_s(scenario)
     run_dir = Path(tempfile.mkdtemp(prefix="hil-session-"))
     endpoints = run_dir / "endpoints.json"
     env = dict(os.environ, PYTHONUNBUFFERED="1")

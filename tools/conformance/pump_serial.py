@@ -754,7 +754,7 @@ def cmd_response_max(ctx: AsenaTester):
     ok = len(f) == 3 and f[0] == "COMMS_RESPONSE_MAX" and bool(UINT.fullmatch(f[1])) and f[2] == "ms"
     c.expect(ok, f"COMMS_RESPONSE_MAX -> {reply}")
     if ok:
-        c.expect(int(f[1]) > 0, f"watchdog {f[1]} ms > 0 (a real GH reports 4000, the rig 10000)")
+        c.expect(int(f[1]) > 0, f"watchdog {f[1]} ms > 0 (a real GH reports 4000, so does the rig by default)")
     return c.verdict()
 
 
