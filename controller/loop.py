@@ -17,8 +17,9 @@ input), then:
   when due). Several samples queued (the loop was late) are all fed, one cycle.
 - no trigger for `period_s + sample_overdue_s` since the last cycle (BIS lost,
   no SYNC): a cycle on the timer, then every `period_s`: the supervisor decides
-  with no sample (hold, fallback) and a changed rate goes out; an unchanged
-  one is left to the timers below.
+  with no sample (hold, fallback). CAN: the rate goes out (an RPDO is the
+  pump's setpoint, not a transaction); Asena: a changed rate goes out, an
+  unchanged one is left to the keep-alive timer below.
 - between cycles, the drivers' own timers: the Asena keep-alive every second
   (`next_keepalive_s`), our CAN heartbeat (`next_heartbeat_s`).
 - Lost ports: a BIS port that fails is reopened every `reopen_every_s` (one
@@ -73,6 +74,9 @@ from protocol.links import LinkError
 LINK_ERRORS = (OSError, LinkError)
 BIS_ERRORS = (*LINK_ERRORS, BisPortLost)
 REOPEN_ATTEMPT_WAIT_S = 0.0     # one attempt per try: the loop paces the retries itself
+# Clock s between keep-alives while they fail (Asena): a lossy line still feeds the pump's
+# 4 s watchdog, without a keep-alive storm.
+KEEPALIVE_RETRY_S = 0.25
 
 
 # --- what the loop needs from the drivers ------------------------------------------
@@ -611,7 +615,7 @@ class ControlLoop:
         wake = self._next_cycle_s
         if self.pump_kind == "can":
             wake = min(wake, self.pump.client.next_heartbeat_s)
-        elif self._last_rate is not None or self.cycles:
+        else:
             wake = min(wake, max(self.pump.client.next_keepalive_s, self._keepalive_retry_s))
         if self._bis_lost:
             wake = min(wake, self._bis_next_try_s)
@@ -661,12 +665,11 @@ class ControlLoop:
             if self.pump.client.send_heartbeat_if_due(now):
                 self.counters["heartbeats"] += 1
             return
-        if (self._last_rate is not None or self.cycles) and now >= max(self.pump.client.next_keepalive_s,
-                                                                        self._keepalive_retry_s):
+        if now >= max(self.pump.client.next_keepalive_s, self._keepalive_retry_s):
             was_lost = self.pump.port_lost
             record = self.pump.keep_alive(now, self._wall())
-            if not record.get("ok"):     # not again at once: the next try a period on
-                self._keepalive_retry_s = self.clock.now() + self.settings.period_s
+            if not record.get("ok"):     # the pump may not have it: again soon, not at once
+                self._keepalive_retry_s = self.clock.now() + KEEPALIVE_RETRY_S
             self.counters["keep_alives"] += 1
             self.log.write("keep_alive", now, **record)
             if record.get("port_lost") and not was_lost:
@@ -685,24 +688,25 @@ class ControlLoop:
         self._log_decision(decision, on_timer)
         rate = decision.rate_mg_min
         if self.pump_kind == "can":
-            self._can_command(now, rate)
+            self._can_command(now, rate, on_timer)
         elif not on_timer or (self._last_rate is None and rate > 0) or (
                 self._last_rate is not None and rate != self._last_rate):
             self._serial_command(now, rate, on_timer)
         self._follow_up(now, decision)
         self.cycles += 1
 
-    def _can_command(self, t_s: float, rate_mg_min: float) -> None:
+    def _can_command(self, t_s: float, rate_mg_min: float, on_timer: bool = False) -> None:
         client = self.pump.client
         client.begin_cycle(t_s)
+        extra = {"on_timer": True} if on_timer else {}
         try:
             rate_ml_h = client.command_rate(rate_mg_min)
-            self.log.write("command", t_s, rate_mg_min=rate_mg_min, rate_ml_h=rate_ml_h)
+            self.log.write("command", t_s, rate_mg_min=rate_mg_min, rate_ml_h=rate_ml_h, **extra)
             self.counters["commands"] += 1
             self._last_rate = rate_mg_min
         except (can.CanError, RuntimeError, ValueError, *LINK_ERRORS) as error:
             self.counters["command_failures"] += 1
-            self.log.write("command", t_s, rate_mg_min=rate_mg_min, ok=False, error=repr(error))
+            self.log.write("command", t_s, rate_mg_min=rate_mg_min, ok=False, error=repr(error), **extra)
 
     def _serial_command(self, t_s: float, rate_mg_min: float, on_timer: bool = False) -> None:
         if self.pump.needs_reinitialise():     # port lost or remote refused: try first
@@ -758,6 +762,8 @@ class ControlLoop:
             try:
                 reply = self.pump.acknowledge()
                 self.log.write("acknowledge", t_s, alarms=decision.alarms, reply=reply)
+            except ClockLost:
+                raise
             except Exception as error:   # the driver's failure is logged, the loop goes on
                 self.log.write("acknowledge", t_s, alarms=decision.alarms, ok=False, error=repr(error))
         if decision.reinitialise and self.pump.reinitialise_when_silent:
@@ -767,7 +773,7 @@ class ControlLoop:
 
     def _follow_up_pump(self, t_s: float) -> None:
         if self.pump.needs_reinitialise():
-            self._reinitialise(t_s, "pump rebooted or port lost")
+            self._reinitialise(t_s, "pump rebooted, port lost or remote control refused")
 
     def _reinitialise(self, t_s: float, why: str) -> None:
         """Reopen / re-initialise the pump through its driver, at most every reopen_every_s."""
@@ -814,6 +820,7 @@ class ControlLoop:
 
     def _check_rig(self) -> None:
         now = self.clock.now()
+        self._heard(now)             # what the pass's own exchanges read
         limit = self.settings.rig_gone_after_s
         if now - self._last_heard_s > limit:
             self.stop(f"rig gone: nothing from any device for {now - self._last_heard_s:.1f} s "

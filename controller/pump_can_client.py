@@ -82,7 +82,11 @@ from protocol.links import open_can
 log = logging.getLogger("hil.pump_can_client")
 
 SYNC_PERIOD_S = 1.0          # simulation seconds per SYNC (the rig's Ts)
-DEFAULT_BOOTUP_WAIT_S = 1.0
+# Clock s to wait for the pump's boot-up or heartbeat before configuring it (a CANopen master
+# checks a node is there first). Long enough for a realtime rig at high speed, whose loopback
+# hub holds a new client's frames 0.1 s of wall clock (emulators/canbus.py); it ends at the
+# first heartbeat, so in lockstep it costs nothing.
+DEFAULT_BOOTUP_WAIT_S = 10.0
 DEFAULT_SDO_TIMEOUT_S = 1.0
 DEFAULT_STATUS_WAIT_S = 0.05
 DEAD_BUS_WAIT_S = 0.1        # wall: one wait_sync on a closed bus (no spinning, no long block)
@@ -419,11 +423,10 @@ class CanopenPumpClient:
     # ----- bring-up ------------------------------------------------------------------
     def connect(self) -> PumpInfo:
         """Find the pump, read its configuration, arm its consumer heartbeat, start it."""
-        self.poll()
-        if not self._seen_pump.is_set():
-            # No wait for a boot-up: the rig produces heartbeats in simulation time, and in
-            # lockstep its clock waits for a controller; a silent pump may still answer SDO.
-            log.info("no boot-up or heartbeat from node %d yet; trying SDO", self.node_id)
+        if not self._run_bus_until(self._seen_pump.is_set, self.bootup_wait_s):
+            # a pump with its heartbeat off may still answer SDO
+            log.info("no boot-up or heartbeat from node %d within %.1f s; trying SDO",
+                     self.node_id, self.bootup_wait_s)
         self._configure()
         return self.info
 

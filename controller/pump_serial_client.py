@@ -161,6 +161,7 @@ class AsenaPumpClient:
         self.stale_replies = 0          # replies that came too late or unasked, discarded
         self.timeouts = 0
         self.keepalive_t_s: float | None = None   # clock time of the last keep-alive answered
+        self.connected_t_s = 0.0                  # clock time of the last connect()
         self.clock = clock if clock is not None else WallClock()
         self._counts = self.clock.channel("pump")
         self._frames: list = []         # decoded by the clock's drain, not yet taken
@@ -247,7 +248,8 @@ class AsenaPumpClient:
         self.info = PumpInfo(serial_no, key, version, response_max, rate_max, syringe,
                              concentration, source)
         self.last_status = None
-        self.keepalive_t_s = None       # the bus time of this REMOTE_CTRL is unknown: due next cycle
+        self.keepalive_t_s = None       # due at the next cycle (as it always was) ...
+        self.connected_t_s = self.clock.now()   # ... and connect's REMOTE_CTRL fed the watchdog now
         return self.info
 
     # -- conversions ------------------------------------------------------------------------------
@@ -281,9 +283,10 @@ class AsenaPumpClient:
     @property
     def next_keepalive_s(self) -> float:
         """When the next keep-alive is due, on the clock (now, if it is due already)."""
-        if self.keepalive_t_s is None or self.info is None:
+        if self.info is None:
             return self.clock.now()
-        return self.keepalive_t_s + self.keepalive_period_s
+        last = self.keepalive_t_s if self.keepalive_t_s is not None else self.connected_t_s
+        return last + self.keepalive_period_s
 
     def begin_cycle(self, t_s: float | None = None) -> bool:
         """Send the first command of the cycle at bus time t_s now (the keep-alive if
@@ -417,6 +420,8 @@ class AsenaPumpClient:
             except (serial.SerialException, OSError) as error:
                 self._lost(error)
             if reply is not None:
+                if isinstance(reply, a.ErrorReply) and reply.code == ErrorCode.NOT_REMOTE:
+                    self.keepalive_t_s = None      # remote control is gone: take it again first
                 return reply
         self.timeouts += 1
         raise PumpTimeout(command.NAME, self.reply_timeout_s, self.retries + 1)

@@ -656,12 +656,17 @@ class FaultTimeline:
             return False
         return True
 
-    def resume(self) -> bool:
-        """The session's `continue`; False if nothing was waiting."""
+    @property
+    def waiting_for(self) -> str | None:
+        """What the clock waits for: "controller_killed", "controller_restarted" or None."""
+        return self._wait["for"] if self._wait is not None else None
+
+    def resume(self, by: str = "session") -> bool:
+        """The session's `continue` (or the rig's, `by`); False if nothing was waiting."""
         if self._wait is None:
             return False
         self._log("session_continue", "faults", fault="controller_kill", id=self._wait["id"],
-                  waited_for=self._wait["for"],
+                  waited_for=self._wait["for"], by=by,
                   waited_s=round(time.monotonic() - self._wait["since"], 3))
         self._wait = None
         return True

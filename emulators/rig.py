@@ -433,8 +433,13 @@ class Rig:
         return bool(ready)
 
     def _wait_for_control(self) -> None:
+        # Until a host takes the pump, or every participant of the clock waits for time (a
+        # controller that waits for the pump's first heartbeat before it configures it).
+        server = self.clock_server
         while not self._in_control and not self._stopping:
             self._serve(0.05)
+            if server.participants and server.ready(self.t_s) and self._ports_idle():
+                break
         # The host's start-up exchanges that follow its taking control (canopen: a read-back
         # of the status word after NMT start) run to their end before tick 0: the barrier.
         self._barrier(0.0, start=True)
@@ -458,8 +463,12 @@ class Rig:
                 self.faults.tick(self.t_s)   # faults start and end; held bytes and frames go out
                 if self.faults.waiting():    # controller_kill: the session acts, the clock waits
                     paused_s = time.monotonic()
+                    joined = server.stats["joined"] if server is not None else 0
                     while self.faults.waiting() and not self._stopping:
                         self._serve(0.05)
+                        if lockstep and self._restarted_controller_waits(joined):
+                            self.faults.resume(by="rig: the restarted controller joined the clock "
+                                                  "and waits for time")
                     if server is not None:
                         server.time(self.t_s, newcomers_only=True)   # a restarted controller
                     if cfg.clock == "realtime":
@@ -514,6 +523,14 @@ class Rig:
             self.event("rig_end", ticks=self.stats["ticks"], instants=self.stats["instants"],
                        ended_by="hang guard" if failure is not None else "run",
                        wall_s=round(time.monotonic() - wall_start, 3))
+
+    def _restarted_controller_waits(self, joined_before: int) -> bool:
+        """A controller restart's hold can end: a participant joined during it and everyone
+        now waits for time (the newcomer has opened its ports and asked for what it needs),
+        so the instant goes on the same however long the process took to start."""
+        server = self.clock_server
+        return (self.faults.waiting_for == "controller_restarted" and server.stats["joined"] > joined_before
+                and server.ready(self.t_s) and self._ports_idle())
 
     def _outputs_done(self) -> None:
         """Lockstep: the instant's device outputs are out (the hub's queue sent): Outputs."""

@@ -45,7 +45,7 @@ POLL_SLICE_S = 0.01          # wall: channels without a file descriptor are poll
 _RECV_BYTES = 65536
 
 
-class ClockError(RuntimeError):
+class ClockError(Exception):
     """The clock refused what this participant said (an Error message), or cannot be joined."""
 
 
@@ -278,7 +278,10 @@ class LockstepClock(_Joined):
         watched = channel in self._watched
         super().unwatch(channel, announce)
         if watched and announce:
-            self._send(cc.encode(cc.Close(channel.name)))
+            try:
+                self._send(cc.encode(cc.Close(channel.name)))
+            except ClockLost:       # the rig has gone: there is nobody to tell
+                pass
 
     def _reads(self) -> int:
         return sum(ch.read for ch in self._watched)

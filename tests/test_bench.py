@@ -107,7 +107,7 @@ def test_bench_json_has_every_required_figure_as_a_number(tiny_run):
     assert "peer_us_per_step" not in figures          # skipped: no figure, and the reason is given
     assert figures["details"]["peer"]["reason"]
     details = figures["details"]
-    assert details["lockstep"]["can"]["windows_timed_out"] == 0
+    assert details["lockstep"]["can"]["instants"] == 0     # no timer of the controller between ticks
     assert details["lockstep"]["serial"]["runs"][0]["sim_s"] == 40.0
 
 

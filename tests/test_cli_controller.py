@@ -58,7 +58,7 @@ def test_missing_endpoints_file_after_waiting(capsys, tmp_path):
     ({**GOOD_CAN, "pump_node_id": 200}, None, ["pump_node_id", "1..127"]),
     ({**GOOD_CAN, "pump_eds": "/no/such.eds"}, None, ["pump_eds"]),
     (GOOD_CAN, "serial", ["pump_serial"]),
-    ({**GOOD_CAN, "speed": 0}, None, ["speed"]),
+    ({**GOOD_CAN, "clock": 7}, None, ["clock", "socket"]),
 ])
 def test_bad_endpoints_name_the_field(tmp_path, fields, pump, words):
     path = write_endpoints(tmp_path, **fields)

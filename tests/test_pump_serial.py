@@ -374,7 +374,7 @@ def test_client_connects_cycles_and_reads(make_rig):
 
     for _ in range(30):                                           # a cycle per 1 s BIS sample
         rig.advance(1)
-        assert client.cycle(20.0).ok
+        assert client.cycle(20.0, t_s=rig.t_s).ok                 # its bus time paces the keep-alive
     assert client.volume_infused_ml() == 1.0                      # 120 ml/h for 30 s
     status = client.status()
     assert status.running and status.rate_ml_h == 120.0

@@ -20,6 +20,7 @@ import canopen
 import pytest
 import serial
 
+from protocol.clock import ClockLost, join_clock
 from protocol import asena
 from protocol import bis_binary as bb
 from protocol import pump_profile as pp
@@ -141,7 +142,8 @@ def asena_exchange(port: serial.Serial, *fields: str) -> asena.AsenaFrame:
 
 def test_asena_client_takes_remote_control_sets_and_reads_rate_and_volume(realtime_rig):
     endpoints, _ = realtime_rig
-    port = serial.Serial(endpoints["pump_serial"], 38400, timeout=0.05)
+    # short reads: at speed 20 the pump's 4 s watchdog is 0.2 s of wall clock
+    port = serial.Serial(endpoints["pump_serial"], 38400, timeout=0.005)
     serial_no = asena_exchange(port, "INST_SERIALNO").fields[1]
     refused = asena_exchange(port, "INF_RATE", "120.00", "ml/h")
     assert refused.command == "ERROR" and "NOT_REMOTE" in refused.fields
@@ -155,7 +157,7 @@ def test_asena_client_takes_remote_control_sets_and_reads_rate_and_volume(realti
     while volume <= 0.1 and time.monotonic() < deadline:
         asena_exchange(port, "REMOTE_CTRL", "ENABLED", asena.remote_key(serial_no))   # keep-alive
         volume = float(asena_exchange(port, "INF_VI").fields[1])
-        time.sleep(0.1)
+        time.sleep(0.02)
     port.close()
     assert volume > 0.1
 
@@ -168,15 +170,22 @@ def lockstep_session(tmp_path: Path, ticks: int) -> Path:
 
     process, endpoints = start_rig(tmp_path, "--clock", "lockstep", "--pump", "can", "--duration", str(ticks),
                                    "--noise", "--seed", "3")
-    bis = BisClient(endpoints["bis"], endpoints["bis_mode"])
+    clock = join_clock(endpoints["clock"], "test-controller")
+    bis = BisClient(endpoints["bis"], endpoints["bis_mode"], clock=clock)
     bis.connect()
-    pump = CanopenPumpClient(endpoints["can"], endpoints["pump_node_id"], endpoints["pump_eds"],
-                             bootup_wait_s=0.1)
+    pump = CanopenPumpClient(endpoints["can"], endpoints["pump_node_id"], endpoints["pump_eds"], clock=clock)
     pump.connect()
     algorithm = make_algorithm("pid")
     rate = 0.0
+    syncs = 0
     try:
-        while pump.wait_sync(3.0) is not None:
+        while True:
+            try:
+                if pump.wait_sync(3.0) is None:     # 3 s of the rig's time
+                    break
+            except ClockLost:                       # the rig ended after its last tick
+                break
+            syncs += 1
             for sample in bis.read_samples(0):
                 if sample.bis is not None:
                     rate = algorithm.update(sample.bis, sample.t_s)
@@ -184,9 +193,10 @@ def lockstep_session(tmp_path: Path, ticks: int) -> Path:
     finally:
         pump.close()
         bis.close()
-    out, _ = process.communicate(timeout=20)     # the rig ends by itself after its last tick
+        clock.close()
+    out, _ = process.communicate(timeout=20)
     assert process.returncode == 0, out
-    assert "0 windows timed out" in out
+    assert f"ended after {ticks} ticks" in out and syncs == ticks
     return tmp_path / "record"
 
 

@@ -114,7 +114,8 @@ def test_unknown_name_and_missing_file_are_refused_naming_them(tmp_path):
     ("[clock]\nmode = \"realtime\"\nspeed = 0", "clock.speed", "> 0"),
     ("[clock]\nmode = \"realtime\"\nspeed = -2.5", "clock.speed", "> 0"),
     ("[clock]\nspeed = 10", "clock.speed", "realtime"),                   # lockstep has no speed
-    ("[clock]\nmode = \"realtime\"\nwindow_limit_s = 1", "clock.window_limit_s", "lockstep"),
+    ("[clock]\nmode = \"realtime\"\nhang_guard_s = 1", "clock.hang_guard_s", "lockstep"),
+    ("[clock]\nwindow_limit_s = 1", "clock.window_limit_s", "hang_guard_s"),
     ("[algorithm]\nname = \"mpc\"", "algorithm.name", '"amcnfc", "pid", "event-pid"'),
     ("[algorithm.settings]\nk = {a = 1}", "algorithm.settings.k", "a number"),
     ("[algorithm.settings]\nalpha_init = [\"x\"]", "algorithm.settings.alpha_init", "numbers"),
@@ -308,7 +309,7 @@ def test_a_given_seed_pins_its_stream_only_and_the_as_run_file_writes_all_seeds(
 def test_any_description_and_number_survive_the_writer(description, target, window, t_s, note):
     s = dataclasses.replace(parse('[[events]]\nt_s = 1\nkind = "syringe_empty"'),
                             description=description, target_bis=target)
-    s = dataclasses.replace(s, clock=dataclasses.replace(s.clock, window_limit_s=window),
+    s = dataclasses.replace(s, clock=dataclasses.replace(s.clock, hang_guard_s=window),
                             events=(dataclasses.replace(s.events[0], t_s=t_s, note=note),))
     assert parse_scenario(scenario_to_toml(s)) == s
 

@@ -220,7 +220,7 @@ def bench_scenario(face: str = "can", duration_s: float | None = None, clock: st
 
 
 def rig_end(out_dir: Path) -> dict:
-    """The rig's last word in events.jsonl (ticks, windows_timed_out, wall_s of its loop)."""
+    """The rig's last word in events.jsonl (ticks, instants, wall_s of its loop)."""
     path = Path(out_dir) / "events.jsonl"
     for line in reversed(path.read_text().splitlines() if path.exists() else []):
         event = json.loads(line)
@@ -245,7 +245,7 @@ def lockstep_session(face: str, duration_s: float, out_dir: Path) -> dict:
         raise RuntimeError(f"the {face} lockstep session {result.status}: {'; '.join(result.problems)}")
     end = rig_end(out_dir)
     return {"sim_s": scenario.duration_s, "loop_wall_s": end["wall_s"], "session_wall_s": result.wall_s,
-            "windows_timed_out": end["windows_timed_out"], "cpu_s": cpu_s}
+            "instants": end["instants"], "cpu_s": cpu_s}
 
 
 def bench_lockstep(face: str, repeats: int, duration_s: float, work_dir: Path) -> dict:
@@ -258,7 +258,7 @@ def bench_lockstep(face: str, repeats: int, duration_s: float, work_dir: Path) -
             "overhead_s": _spread([r["session_wall_s"] - r["loop_wall_s"] for r in runs]),
             # CPU of both processes over the session's wall time: cores one session keeps busy
             "cores_busy": _spread([r["cpu_s"] / r["session_wall_s"] for r in runs]),
-            "windows_timed_out": sum(r["windows_timed_out"] for r in runs)}
+            "instants": sum(r["instants"] for r in runs)}
 
 
 def study_sessions() -> tuple[list[float], str]:

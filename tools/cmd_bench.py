@@ -71,8 +71,8 @@ def report_lines(d: dict) -> list[str]:
         lines.append(f"  whole session: {_s(run['session_sim_s_per_s'], '.0f')} simulated s per wall s "
                      f"(wall {_s(run['session_wall_s'], '.2f', ' s')}; start-up and stop {run['overhead_s']['median']:.2f} s; "
                      f"{run['cores_busy']['median']:.2f} cores busy)")
-        if run["windows_timed_out"]:
-            lines.append(f"  ({run['windows_timed_out']} lockstep windows timed out)")
+        if run["instants"]:
+            lines.append(f"  ({run['instants']} instants within ticks: a participant's own timers)")
         study = d["study"][face]
         lines.append(f"  paper study with this pump: {study['sessions']} sessions, {study['simulated_s'] / 3600:.1f} h "
                      f"simulated -> {_minutes(study['wall_s'])} with {study['jobs']} jobs "

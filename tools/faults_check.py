@@ -44,10 +44,10 @@ t1 + 30 s at most (WINDOW_AFTER_S), that end excluded.
   events.jsonl and controller.jsonl parse line by line, the rig logged its
   end and the fault's start (and end, for a fault with a duration).
 
-Controller times: the controller's log is in its own bus time (SYNC count,
-BIS sample time), which a restarted controller starts again from 0 at the
-tick it joined; each run after a `controller_kill` restart is shifted by
-that tick's time, so every time here is the rig's.
+Controller times: the controller's log is on the rig's clock (the clock
+channel, protocol/spec/clock.md), a restarted controller's too, so every time
+here is the rig's; the entries of each run after a `controller_kill` restart
+carry `run` (1, 2, ...).
 """
 from __future__ import annotations
 
@@ -123,7 +123,7 @@ class FaultOutcome:
 class Record:
     trend: dict
     events: list[dict]
-    controller: list[dict]        # with t_s shifted to the rig's time (see the module docstring)
+    controller: list[dict]        # on the rig's clock (see the module docstring)
     problems: list[str]
 
 
@@ -152,16 +152,11 @@ def read_record(session_dir: Path) -> Record:
         trend = {}
     events = _json_lines(session_dir / "events.jsonl", problems)
     controller = _json_lines(session_dir / "controller.jsonl", problems)
-    restarts = [e["t_s"] for e in events if e.get("kind") == "fault_end"
-                and e.get("fault") == "controller_kill" and "ended_by" not in e]
     runs = -1
-    shift = 0.0
     for entry in controller:
         if entry.get("kind") == "controller_start":
             runs += 1
-            shift = restarts[runs - 1] if 0 < runs <= len(restarts) else 0.0
-        if runs > 0 and isinstance(entry.get("t_s"), (int, float)):
-            entry["t_s"] = entry["t_s"] + shift
+        if runs > 0:
             entry["run"] = runs
     return Record(trend, events, controller, problems)
 

@@ -77,6 +77,23 @@ def _append_event(out_dir: Path, kind: str, **fields) -> None:
         f.write(json.dumps({"t_s": None, "kind": kind, "source": "session", **fields}, sort_keys=True) + "\n")
 
 
+def _rig_errors(out_dir: Path) -> list[dict]:
+    """The events that say why a rig ended with an error (its hang guard)."""
+    found = []
+    try:
+        lines = (out_dir / "events.jsonl").read_text().splitlines()
+    except OSError:
+        return found
+    for line in lines:
+        try:
+            event = json.loads(line)
+        except ValueError:
+            continue
+        if event.get("kind") == "hang_guard":
+            found.append(event)
+    return found
+
+
 def _stop(process: subprocess.Popen, grace_s: float = 5.0) -> int | None:
     if process.poll() is None:
         process.send_signal(signal.SIGTERM)
@@ -244,6 +261,8 @@ def run_session(scenario: Scenario, out_dir: Path, wall_limit_s: float | None = 
         if status == "completed" and rig_status != 0:
             status = "rig failed"
             problems.append(f"the rig exited with status {rig_status} (see rig.log)")
+            problems += [f"the rig's {event['kind'].replace('_', ' ')}: {event['error']}"
+                         for event in _rig_errors(out_dir)]
         # The controller notices the rig has gone; give it a moment to log that.
         if controller.process is not None:
             try:
