@@ -581,9 +581,8 @@ class ControlLoop:
             self._last_heard_s = now
             self._next_cycle_s = now + self.settings.period_s + self.settings.sample_overdue_s
             while self._stop_reason is None:
-                self._pass()
+                self._pass()                 # the records are written in its wait (idle_work)
                 self._check_rig()
-                self.log.flush()             # the pass's commands are out: now the records
                 if self.max_cycles is not None and self.cycles >= self.max_cycles:
                     self.stop("max_cycles")
         except ClockLost as error:
@@ -625,7 +624,9 @@ class ControlLoop:
         clock = self.clock
         self._samples += self._read_bis()      # what the last pass's own waits drained
         if not self._trigger_pending():
-            clock.wait(self._wake_s())
+            # the records are written while the clock knows this end waits: in lockstep the
+            # rig's next instant is not held up by them
+            clock.wait(self._wake_s(), idle_work=self.log.flush)
             self._samples += self._read_bis()
         now = clock.now()
         if self.pump_kind == "can":

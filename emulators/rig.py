@@ -71,6 +71,8 @@ TS_S = 1.0
 TIME_PERIOD_TICKS = 60
 # Lockstep: how long one wait of the barrier may block before the hang guard is checked (wall s).
 HANG_CHECK_S = 0.5
+# Lockstep: how long the barrier polls for a participant's answer before it sleeps (wall s).
+LOCKSTEP_SPIN_S = 0.002
 # A realtime window's last part is polled, not slept: epoll rounds a timeout up to whole
 # milliseconds, and waking an idle (virtual) CPU costs about as much again, so a tick that
 # slept to its deadline started ~1 ms late (hil bench). 2 ms of polling a tick is 0.2 % of
@@ -409,7 +411,7 @@ class Rig:
         signal.signal(signal.SIGINT, handler)
         signal.signal(signal.SIGTERM, handler)
 
-    def _serve(self, timeout_s: float | None) -> bool:
+    def _serve(self, timeout_s: float | None, spin_s: float = 0.0) -> bool:
         """Wait up to timeout_s for input, then let every face handle what is there.
         Returns whether any input was there."""
         hub = self.hub
@@ -421,7 +423,15 @@ class Rig:
         # The frames and the sample of the tick are out: the controller works on them (on the
         # other core) while the rig writes the record of the tick before.
         self._write_trend_row()
-        ready = self._selector.select(timeout_s)
+        ready = self._selector.select(0 if spin_s else timeout_s)
+        if not ready and spin_s:
+            # lockstep: the answer usually comes within a few hundred microseconds; polling for
+            # it saves waking an idle CPU (about 0.1 ms each time, several times a tick)
+            select, end = self._selector.select, time.perf_counter() + spin_s
+            while not ready and time.perf_counter() < end:
+                ready = select(0)
+            if not ready:
+                ready = select(timeout_s)
         faces = {key.data for key, _ in ready} if ready else ()
         if hub is not None and ready:
             hub.service(ready)      # the controller's frames reach the face's bus before it looks
@@ -560,7 +570,7 @@ class Rig:
                 server.time(wake_s)
                 self._outputs_done()
                 continue
-            if self._serve(0 if not served else HANG_CHECK_S):
+            if self._serve(0 if not served else HANG_CHECK_S, 0 if not served else LOCKSTEP_SPIN_S):
                 server.progressed()
             elif served and server.quiet_wall_s() > self.config.hang_guard_s:
                 who = server.blocking(self.t_s) or ["the rig's own ports (bytes pending)"]

@@ -6,6 +6,7 @@
     ...
     clock.now()                                # simulation seconds
     clock.wait(deadline_s)                     # True: input was drained; False: deadline_s reached
+    clock.wait(deadline_s, idle_work=log.flush)   # work that may run while the clock moves on
 
 Every timer of a participant (reply timeouts, keep-alives, heartbeats, hold and
 fallback) is a deadline on this clock, so its code is the same in front of a
@@ -31,6 +32,7 @@ record does not depend on it, only the number of messages.
 from __future__ import annotations
 
 import math
+import os
 import select
 import socket
 import struct
@@ -39,6 +41,8 @@ import time
 from protocol import clock_channel as cc
 
 REPLY_GRACE_S = 0.002        # wall: a reply wait polls this long before telling the clock it is idle
+IDLE_SPIN_S = 0.002          # wall: lockstep, once idle: poll this long before sleeping (the next
+                             # instant usually comes within it; waking an idle CPU costs ~0.1 ms)
 OUTPUTS_WAIT_S = 5.0         # wall: how long the instant's announced outputs may take to be readable
 JOIN_TIMEOUT_S = 10.0        # wall: Hello -> Welcome
 POLL_SLICE_S = 0.01          # wall: channels without a file descriptor are polled this often
@@ -154,7 +158,9 @@ class WallClock(_Clock):
     def now(self) -> float:
         return self._mono() - self._start
 
-    def wait(self, until_s: float, reply_expected: bool = False) -> bool:
+    def wait(self, until_s: float, reply_expected: bool = False, idle_work=None) -> bool:
+        if idle_work is not None:
+            idle_work()
         while True:
             if self.drain_now():
                 return True
@@ -239,8 +245,10 @@ class RealtimeClock(_Joined):
             if isinstance(message, cc.Time):
                 self._anchor = (message.now_s, self._mono())
 
-    def wait(self, until_s: float, reply_expected: bool = False) -> bool:
+    def wait(self, until_s: float, reply_expected: bool = False, idle_work=None) -> bool:
         self._take_messages()
+        if idle_work is not None:
+            idle_work()
         while True:
             if self.drain_now():
                 return True
@@ -334,7 +342,15 @@ class LockstepClock(_Joined):
                 else:
                     select.select([ch.fd], [], [], left)
 
-    def wait(self, until_s: float, reply_expected: bool = False) -> bool:
+    def _spin(self, limit_s: float):
+        poll = self._poll.poll
+        end = time.perf_counter() + limit_s
+        while True:
+            events = poll(0)
+            if events or time.perf_counter() >= end:
+                return events
+
+    def wait(self, until_s: float, reply_expected: bool = False, idle_work=None) -> bool:
         if math.isnan(until_s):
             raise ValueError("wait: until_s is NaN")
         before = self._reads()
@@ -344,7 +360,7 @@ class LockstepClock(_Joined):
             return got
         if reply_expected:
             # the reply comes within this instant: poll a moment before telling the clock
-            events = self._poll.poll(REPLY_GRACE_S * 1000.0)
+            events = self._spin(REPLY_GRACE_S)
             if events:
                 before = self._reads()
                 if any(fd == self._sock_fd for fd, _ in events):
@@ -354,9 +370,15 @@ class LockstepClock(_Joined):
                 if self._now >= until_s:
                     return False
         self._idle(until_s)
+        if idle_work is not None:
+            idle_work()                 # the clock knows we are idle: time may move meanwhile
         got = False
+        spin_s = IDLE_SPIN_S
         while True:
-            events = self._poll.poll(self._poll_ms(None))
+            events = self._spin(spin_s) if spin_s else ()
+            spin_s = 0.0
+            if not events:
+                events = self._poll.poll(self._poll_ms(None))
             before = self._reads()
             if any(fd == self._sock_fd for fd, _ in events):
                 self._take_messages()               # the instant's outputs may be read here
