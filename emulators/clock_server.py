@@ -55,6 +55,7 @@ class Participant:
     counts: dict = field(default_factory=dict)     # channel -> (written, read), from the last Idle
     base: dict = field(default_factory=dict)       # channel -> (rig written, rig read) at its Open
     needs_time: bool = False               # joined within the instant: its Time is still to come
+    gone: set = field(default_factory=set)  # channels the rig closed under it, until its Close
     errors: int = 0
 
     @property
@@ -206,6 +207,7 @@ class ClockServer:
                                                     f"this rig has {', '.join(self.channels) or 'none'}")
                 return
             p.idle_until = None
+            p.gone.discard(ch.name)
             if kind is cc.Open:
                 p.base[ch.name] = (ch.written, ch.read)
                 p.counts[ch.name] = (0, 0)
@@ -243,7 +245,17 @@ class ClockServer:
             counts = tuple((name, channels[name].written - base[0]) for name, base in p.base.items())
             self._send(p, cc.encode(cc.Outputs(counts)))
 
+    def channel_gone(self, name: str) -> None:
+        """The rig closed its end of a channel (a device died): a participant that had it open
+        counts as not drained until it has noticed and said Close (so it notices at the
+        instant it happened, however fast it is)."""
+        for p in self.participants.values():
+            if name in p.base:
+                p.gone.add(name)
+
     def _drained(self, p: Participant) -> bool:
+        if p.gone:
+            return False
         channels, counts = self.channels, p.counts
         for name, (base_w, base_r) in p.base.items():
             ch = channels[name]
@@ -260,6 +272,8 @@ class ClockServer:
                 out.append(f"{p.label}: connected, no Hello yet")
             elif p.idle_until is None or p.idle_until <= now_s:
                 out.append(f"{p.label}: busy (not idle)")
+            elif p.gone:
+                out.append(f"{p.label}: has not closed {', '.join(sorted(p.gone))}, which the rig closed")
             elif not self._drained(p):
                 out.append(f"{p.label}: channels not drained ({self._describe_counts(p)})")
         return out

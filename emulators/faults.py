@@ -19,6 +19,7 @@ simulation time, and triggered at run time.
 | kind | acts on | start / end |
 |---|---|---|
 | bis_unplugged | the BIS port | silent: nothing passes either way / the cable is back |
+| bis_monitor_killed | the BIS monitor | its port closes and its path goes (the daemon died: the host's reads fail) / a new port at the same path, the monitor's output off until the host asks again (it was restarted) |
 | sensor_off, lead_off | the BIS monitor model | `set_sensor_off`, `set_lead_off` (channel 1) on / off |
 | artifact | the BIS monitor model | `set_artifact(sqi_pct)` / `set_artifact(False)` |
 | noise_burst | the measured BIS | + N(0, std_bis) each second (seeded), clipped to [0, 100] |
@@ -134,6 +135,7 @@ def _rate():
 # kind -> {parameter: Param}, in the order the scenario writer emits them
 FAULT_KINDS: dict[str, dict[str, Param]] = {
     "bis_unplugged": {"duration_s": _duration()},
+    "bis_monitor_killed": {"duration_s": _duration()},
     "sensor_off": {"duration_s": _duration()},
     "lead_off": {"duration_s": _duration()},
     "artifact": {"duration_s": _duration(), "sqi_pct": Param("float", 0.0, 100.0)},
@@ -156,7 +158,7 @@ FAULT_KINDS: dict[str, dict[str, Param]] = {
                                                  required=False, note="omitted: not restarted")},
 }
 CAN_ONLY_KINDS = ("can_frame_loss", "can_delay")     # need the CAN pump face
-BIS_KINDS = ("bis_unplugged", "sensor_off", "lead_off", "artifact", "noise_burst")
+BIS_KINDS = ("bis_unplugged", "bis_monitor_killed", "sensor_off", "lead_off", "artifact", "noise_burst")
 PUMP_KINDS = ("pump_power_loss", "occlusion", "syringe_empty", "syringe_volume")
 
 
@@ -164,7 +166,7 @@ def fault_link(kind: str, params: dict) -> str | None:
     """The wire a fault needs (bis, pump = the Asena line, can), None for device faults."""
     if kind in CAN_ONLY_KINDS:
         return "can"
-    if kind == "bis_unplugged":
+    if kind in ("bis_unplugged", "bis_monitor_killed"):
         return "bis"
     return params.get("port") or params.get("link")
 
@@ -580,6 +582,7 @@ class FaultTimeline:
         self._runtime_count = 0
         self._wait: dict | None = None       # controller_kill: waiting for the session
         self._nurse: list[Fault] = []        # occlusions ended, alarm to acknowledge
+        self._monitor = None                 # (kill, revive) from the rig: bis_monitor_killed
         self.stats = {"started": 0, "ended": 0, "skipped": 0, "refused": 0}
 
     # -- set-up: links and faces ---------------------------------------------------------
@@ -594,6 +597,11 @@ class FaultTimeline:
     def wrap_bus(self, bus) -> FaultyBus:
         self.bus = FaultyBus(bus, self._clock)
         return self.bus
+
+    def bind_monitor(self, kill, revive) -> None:
+        """The rig's hands for bis_monitor_killed: kill() closes the BIS monitor's port (the
+        daemon died), revive() opens a new one at the same path (it was started again)."""
+        self._monitor = (kill, revive)
 
     def bind_faces(self, bis=None, pump=None, can=None) -> None:
         """The faces behind the links: `bis` and `pump` (Asena) are serviced when held
@@ -705,6 +713,8 @@ class FaultTimeline:
     def _check_device(self, kind: str) -> None:
         if kind in BIS_KINDS and kind != "bis_unplugged" and self.bis_model is None:
             raise FaultError(f"kind: {kind} needs the BIS monitor, which this rig does not run")
+        if kind == "bis_monitor_killed" and self._monitor is None:
+            raise FaultError(f"kind: {kind} needs a rig that can restart its BIS monitor")
         if kind in PUMP_KINDS and (self.pump is None or not self.faces.keys() & {"pump", "can"}):
             raise FaultError(f"kind: {kind} needs a pump face, which this rig does not run")
 
@@ -764,6 +774,12 @@ class FaultTimeline:
     # BIS
     def _start_bis_unplugged(self, fault):
         self._effect(fault, self.ports["bis"], "silent")
+
+    def _start_bis_monitor_killed(self, fault):
+        self._monitor[0]()
+
+    def _end_bis_monitor_killed(self, fault):
+        self._monitor[1]()
 
     def _start_sensor_off(self, fault):
         self.bis_model.set_sensor_off(True)

@@ -373,6 +373,9 @@ class Rig:
             self.faces.append(self.can_face)
             self.endpoints["can"] = can_config
         self.faults.bind_faces(bis=self.bis_face, pump=self.serial_face, can=self.can_face)
+        if self.bis_face is not None:
+            self._bis_port_args = (run_dir / "bis", capture("bis-serial"))
+            self.faults.bind_monitor(self._kill_bis_monitor, self._revive_bis_monitor)
         # the clock channel: first of the faces, so a participant's Open is read before the
         # bytes it sends on the channel it opens
         self.clock_server = ClockServer(run_dir / "clock.sock", mode=cfg.clock, speed=cfg.speed, tick_s=TS_S,
@@ -533,6 +536,34 @@ class Rig:
             self.event("rig_end", ticks=self.stats["ticks"], instants=self.stats["instants"],
                        ended_by="hang guard" if failure is not None else "run",
                        wall_s=round(time.monotonic() - wall_start, 3))
+
+    def _kill_bis_monitor(self) -> None:
+        """bis_monitor_killed: the monitor's process died: its port closes, its path goes."""
+        face = self.bis_face
+        for fd in face.fds():
+            self._selector.unregister(fd)
+        self.faces.remove(face)
+        face.close()
+        self.bis_face = None
+        self.faults.faces.pop("bis", None)
+        self.clock_server.channel_gone("bis")
+
+    def _revive_bis_monitor(self) -> None:
+        """It was started again: a new port at the same path, output off until asked."""
+        from emulators.bis_monitor import BisMonitorFace
+        from emulators.pty_port import PtyPort
+        cfg = self.config
+        path, capture_path = self._bis_port_args
+        pty = PtyPort(path, capture_path=capture_path)
+        self.channels["bis"] = pty.counts("bis")
+        port = self.faults.ports["bis"]
+        port.port = pty                      # the fault layer stays in front of the new port
+        self.bis_face = BisMonitorFace(port, self.bis_model, mode=cfg.bis_mode,
+                                       ascii_period_s=cfg.bis_ascii_period_s, link=self.face_link("bis"))
+        self.faces.append(self.bis_face)
+        for fd in self.bis_face.fds():
+            self._selector.register(fd, selectors.EVENT_READ, self.bis_face)
+        self.faults.faces["bis"] = self.bis_face
 
     def _restarted_controller_waits(self, joined_before: int) -> bool:
         """A controller restart's hold can end: a participant joined during it and everyone
