@@ -1,6 +1,6 @@
 """What the rig expects of a device's wire face, and what a face may tell the rig.
 
-The rig owns one clock and one single-threaded event loop. A face never
+The rig owns one clock (emulators/clock_server.py) and one single-threaded event loop. A face never
 starts a thread and never sleeps: the rig waits on its file descriptors and
 calls `service` whenever input may be there, and `publish` at every tick.
 See the order of a tick in emulators/rig.py.
@@ -14,7 +14,7 @@ class RigLink(Protocol):
     """Callbacks from a face to the rig."""
 
     def command_received(self) -> None:
-        """A rate command arrived (closes the lockstep window)."""
+        """A rate command arrived (the rig's tick log notes when)."""
 
     def host_took_control(self) -> None:
         """A controller took the pump (NMT operational, Asena remote enabled)."""

@@ -59,8 +59,8 @@ realtime (tick resolution).
 
 A device writing into a held line is told its bytes went out (a UART does
 not know the cable); a write that nothing of passes (unplugged, all bytes
-dropped) returns 0, so the rig's lockstep window does not wait for an answer
-to a sample that never reached the host.
+dropped) returns 0: nothing reached the host (the clock's barrier counts only
+bytes that reached the port).
 
 ## Seeds and counts
 

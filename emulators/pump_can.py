@@ -7,7 +7,7 @@ canopen that runs on the wall clock. The rig calls, per tick (emulators/rig.py):
 
     face.service(t_s)        # whenever input may be there: drain bus.recv(0), dispatch
     face.on_sync(t_s)        # right after the rig sent SYNC: EMCY changes, TPDOs, heartbeat
-    face.apply_pending(t_s)  # after the window: the cycle's RPDO goes to the pump model
+    face.apply_pending(t_s)  # after the barrier (or the realtime tick): the cycle's RPDO goes to the pump model
 
 canopen's LocalNode gives the SDO server and the data store; NMT, heartbeat
 (producer and consumer), PDOs and EMCY are done here in simulation time.

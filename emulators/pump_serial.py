@@ -27,10 +27,9 @@ What it does, in the spec's terms:
   extension) acknowledges them all;
 - `INF_RATE^x^ml/h` sets the model's rate on receipt, `INF_STOP` stops it (the
   wire refuses 0 ml/h, so that is how a host commands 0): after either, and
-  before its reply is written, `link.command_received()` closes the rig's
-  lockstep window, whether the pump accepted the command or refused it (a
-  refused command also ends the controller's cycle; waiting for the window's
-  wall-clock limit would only slow the run);
+  before its reply is written, `link.command_received()` tells the rig (its
+  tick log: when the cycle's command came), whether the pump accepted the
+  command or refused it;
 - `publish(t_s)` sends nothing (a real GH never speaks unprompted); it is
   where the face notices a watchdog expiry, new alarms and a power cycle.
 Nothing is clamped: out-of-range values get OUT_OF_RANGE, and a refusal by

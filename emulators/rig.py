@@ -73,6 +73,7 @@ TIME_PERIOD_TICKS = 60
 HANG_CHECK_S = 0.5
 # Lockstep: how long the barrier polls for a participant's answer before it sleeps (wall s).
 LOCKSTEP_SPIN_S = 0.002
+SPIN_BACKOFF = 20          # serve passes without polling after a poll that found nothing
 # A realtime window's last part is polled, not slept: epoll rounds a timeout up to whole
 # milliseconds, and waking an idle (virtual) CPU costs about as much again, so a tick that
 # slept to its deadline started ~1 ms late (hil bench). 2 ms of polling a tick is 0.2 % of
@@ -275,6 +276,7 @@ class Rig:
         self._in_control = False
         self._controlled_by: set[str] = set()   # which faces' hosts took the pump
         self._selector = selectors.DefaultSelector()
+        self._spin_misses = 0
         self.stats = {"ticks": 0, "instants": 0}
         # the rig's end of each device channel, counted for the clock's barrier
         self.channels: dict[str, RigChannel] = {}
@@ -415,24 +417,34 @@ class Rig:
         signal.signal(signal.SIGTERM, handler)
 
     def _serve(self, timeout_s: float | None, spin_s: float = 0.0) -> bool:
-        """Wait up to timeout_s for input, then let every face handle what is there.
-        Returns whether any input was there."""
+        """Wait up to timeout_s for input (polling for spin_s first), then let every face
+        handle what is there. Returns whether any input was there."""
         hub = self.hub
         if hub is not None:
-            hub.flush()     # what was queued since the last pass (a tick's frames) goes out together
+            hub.flush(log=False)   # what was queued since the last pass (a tick's frames) goes out together
             hold_s = hub.timeout()
             if hold_s is not None and (timeout_s is None or hold_s < timeout_s):
                 timeout_s = hold_s
-        # The frames and the sample of the tick are out: the controller works on them (on the
-        # other core) while the rig writes the record of the tick before.
-        self._write_trend_row()
-        ready = self._selector.select(0 if spin_s else timeout_s)
-        if not ready and spin_s:
-            # lockstep: the answer usually comes within a few hundred microseconds; polling for
-            # it saves waking an idle CPU (about 0.1 ms each time, several times a tick)
-            select, end = self._selector.select, time.perf_counter() + spin_s
-            while not ready and time.perf_counter() < end:
-                ready = select(0)
+        select = self._selector.select
+        ready = select(0)
+        if not ready and timeout_s != 0:
+            # Nothing yet: the controller works on what went out (on the other core) while the
+            # rig writes the record (the tick before's trend row, the hub's log lines).
+            self._write_trend_row()
+            if hub is not None:
+                hub.flush()
+            if spin_s and self._spin_misses:
+                self._spin_misses -= 1
+            elif spin_s:
+                # lockstep: the answer usually comes within a few hundred microseconds; polling
+                # for it saves waking an idle CPU (about 0.1 ms each time, several times a
+                # tick). When it did not come (a machine shared with other work), sleep for a
+                # while instead.
+                end = time.perf_counter() + spin_s
+                while not ready and time.perf_counter() < end:
+                    ready = select(0)
+                if not ready:
+                    self._spin_misses = SPIN_BACKOFF
             if not ready:
                 ready = select(timeout_s)
         faces = {key.data for key, _ in ready} if ready else ()
@@ -574,9 +586,10 @@ class Rig:
                 and server.ready(self.t_s) and self._ports_idle())
 
     def _outputs_done(self) -> None:
-        """Lockstep: the instant's device outputs are out (the hub's queue sent): Outputs."""
+        """Lockstep: the instant's device outputs are out (the hub's queue sent; its log lines
+        are written while the rig waits): Outputs."""
         if self.hub is not None:
-            self.hub.flush()
+            self.hub.flush(log=False)
         if self.clock_server is not None:
             self.clock_server.outputs()
 

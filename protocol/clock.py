@@ -23,9 +23,10 @@ Lockstep, participant side: `wait` tells the clock Idle(deadline, counts) and
 blocks; the clock grants time only when every participant is idle and every
 channel drained. A Time message always comes before the instant's device
 outputs (a local stream socket delivers in the sender's order, before the rig
-touches a device), and Outputs after them with the counts written to us, so a
-participant acts on an instant only once all of its outputs are read: the same
-record on an idle or a loaded machine. `reply_expected=True` (a driver waiting
+touches a device; the socket is read whenever a device is, since one poll may
+see a device's byte and miss the Time before it), and Outputs after them with
+the counts written to us, so a participant acts on an instant only once all of
+its outputs are read: the same record on an idle or a loaded machine. `reply_expected=True` (a driver waiting
 for a reply that comes within the instant) delays the Idle by a short poll: the
 record does not depend on it, only the number of messages.
 """
@@ -43,6 +44,7 @@ from protocol import clock_channel as cc
 REPLY_GRACE_S = 0.002        # wall: a reply wait polls this long before telling the clock it is idle
 IDLE_SPIN_S = 0.002          # wall: lockstep, once idle: poll this long before sleeping (the next
                              # instant usually comes within it; waking an idle CPU costs ~0.1 ms)
+SPIN_BACKOFF = 20            # waits without spinning after a spin that found nothing
 OUTPUTS_WAIT_S = 5.0         # wall: how long the instant's announced outputs may take to be readable
 JOIN_TIMEOUT_S = 10.0        # wall: Hello -> Welcome
 POLL_SLICE_S = 0.01          # wall: channels without a file descriptor are polled this often
@@ -138,6 +140,24 @@ class _Clock:
             timeout_s = POLL_SLICE_S if timeout_s is None else min(timeout_s, POLL_SLICE_S)
         return None if timeout_s is None else max(0.0, timeout_s) * 1000.0
 
+    def _timed_wait(self, until_s: float, idle_work) -> bool:
+        """Wait on the local monotonic clock (wall, realtime) until until_s or input."""
+        if idle_work is not None:
+            idle_work()
+        while True:
+            if self.drain_now():
+                return True
+            left = until_s - self.now()
+            if left <= 0:
+                return False
+            events = self._poll.poll(self._poll_ms(left / self.speed if math.isfinite(left) else None))
+            self._clock_events(events)
+            if self._drain_fds(events) or self._drain_unpolled():
+                return True
+
+    def _clock_events(self, events) -> None:
+        """Messages of the clock channel among the events (a joined clock's)."""
+
     def drain_now(self) -> bool:
         """Read whatever every watched channel holds now, without waiting."""
         return self._drain_fds(self._poll.poll(0)) | self._drain_unpolled()
@@ -159,17 +179,7 @@ class WallClock(_Clock):
         return self._mono() - self._start
 
     def wait(self, until_s: float, reply_expected: bool = False, idle_work=None) -> bool:
-        if idle_work is not None:
-            idle_work()
-        while True:
-            if self.drain_now():
-                return True
-            left = until_s - self.now()
-            if left <= 0:
-                return False
-            events = self._poll.poll(self._poll_ms(left if math.isfinite(left) else None))
-            if (events and self._drain_fds(events)) or self._drain_unpolled():
-                return True
+        return self._timed_wait(until_s, idle_work)
 
 
 class _Joined(_Clock):
@@ -245,21 +255,13 @@ class RealtimeClock(_Joined):
             if isinstance(message, cc.Time):
                 self._anchor = (message.now_s, self._mono())
 
+    def _clock_events(self, events) -> None:
+        if any(fd == self._sock_fd for fd, _ in events):
+            self._take_messages()
+
     def wait(self, until_s: float, reply_expected: bool = False, idle_work=None) -> bool:
         self._take_messages()
-        if idle_work is not None:
-            idle_work()
-        while True:
-            if self.drain_now():
-                return True
-            left = until_s - self.now()
-            if left <= 0:
-                return False
-            events = self._poll.poll(self._poll_ms(left / self.speed if math.isfinite(left) else None))
-            if any(fd == self._sock_fd for fd, _ in events):
-                self._take_messages()
-            if self._drain_fds(events) or self._drain_unpolled():
-                return True
+        return self._timed_wait(until_s, idle_work)
 
 
 class LockstepClock(_Joined):
@@ -272,6 +274,7 @@ class LockstepClock(_Joined):
         self._awaiting = False                  # a Time came: its Outputs not yet
         self._targets = None                    # from Outputs: counts to read before acting
         self._told = None                       # (until, counts) of the last Idle sent
+        self._spin_misses = 0                   # waits left without spinning (see _events)
         self.instants = 0
 
     def now(self) -> float:
@@ -343,6 +346,7 @@ class LockstepClock(_Joined):
                     select.select([ch.fd], [], [], left)
 
     def _spin(self, limit_s: float):
+        """Poll (without sleeping) for up to limit_s of wall clock; the events, or () ."""
         poll = self._poll.poll
         end = time.perf_counter() + limit_s
         while True:
@@ -350,47 +354,52 @@ class LockstepClock(_Joined):
             if events or time.perf_counter() >= end:
                 return events
 
+    def _events(self, spin_s: float, block: bool):
+        """What is ready: polled for spin_s first when spinning pays (the other end answered
+        within it the last time: on a machine shared with other work it rarely does, and
+        spinning then only takes a CPU from it), then, if block, waiting for it."""
+        if spin_s and self._spin_misses == 0:
+            events = self._spin(spin_s)
+            if events:
+                return events
+            self._spin_misses = SPIN_BACKOFF
+        elif self._spin_misses:
+            self._spin_misses -= 1
+        return self._poll.poll(self._poll_ms(None) if block else 0)
+
+    def _handle(self, events) -> bool:
+        """The clock's messages first (a Time is queued before the new instant's first byte,
+        so it is seen before them), then every channel; whether input came."""
+        before = self._reads()
+        if events or self._backlog:
+            # Always, not only when the socket is among the events: poll looks at its
+            # descriptors one after the other, so it can see a device's byte that came after
+            # the Time on the socket and miss the Time (measured: once in 20 000 instants).
+            # The Time is in the socket by then: a read now finds it.
+            self._take_messages()            # the instant's outputs may be read here
+        got = self._drain_fds(events) | self._drain_unpolled()
+        return got or self._reads() != before
+
     def wait(self, until_s: float, reply_expected: bool = False, idle_work=None) -> bool:
         if math.isnan(until_s):
             raise ValueError("wait: until_s is NaN")
-        before = self._reads()
-        self._take_messages()
-        got = self.drain_now() | (self._reads() != before)
-        if got or self._now >= until_s:
-            return got
-        if reply_expected:
-            # the reply comes within this instant: poll a moment before telling the clock
-            events = self._spin(REPLY_GRACE_S)
-            if events:
-                before = self._reads()
-                if any(fd == self._sock_fd for fd, _ in events):
-                    self._take_messages()
-                if self._drain_fds(events) | self._drain_unpolled() or self._reads() != before:
-                    return True
-                if self._now >= until_s:
-                    return False
-        self._idle(until_s)
-        if idle_work is not None:
-            idle_work()                 # the clock knows we are idle: time may move meanwhile
-        got = False
-        spin_s = IDLE_SPIN_S
+        got = self._handle(self._poll.poll(0))
+        told = False
+        grace = reply_expected
         while True:
-            events = self._spin(spin_s) if spin_s else ()
-            spin_s = 0.0
-            if not events:
-                events = self._poll.poll(self._poll_ms(None))
-            before = self._reads()
-            if any(fd == self._sock_fd for fd, _ in events):
-                self._take_messages()               # the instant's outputs may be read here
-            got |= self._drain_fds(events) | self._drain_unpolled() | (self._reads() != before)
-            if self._awaiting:
-                continue                            # what came is kept for when its Outputs did
-            if got:
-                return True
-            if self._now >= until_s:
-                return False
-            if self._told != (until_s, self._counts()):
-                self._idle(until_s)      # counts moved (another channel's input): say so
+            if not self._awaiting:           # else what came waits for its instant's Outputs
+                if got or self._now >= until_s:
+                    return got
+                if grace:                    # the reply comes within this instant: poll a moment
+                    grace = False            # before telling the clock this end is idle
+                    got = self._handle(self._events(REPLY_GRACE_S, block=False))
+                    continue
+                if not told or self._told != (until_s, self._counts()):
+                    self._idle(until_s)      # (again when counts moved: another channel's input)
+                    if not told and idle_work is not None:
+                        idle_work()          # the clock knows this end is idle: time may move
+                    told = True
+            got |= self._handle(self._events(IDLE_SPIN_S, block=True))
 
 
 def join_clock(address: str | None, name: str, timeout_s: float = JOIN_TIMEOUT_S):

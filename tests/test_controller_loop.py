@@ -83,9 +83,11 @@ class SimClock:
     def unwatch(self, channel, announce: bool = True) -> None:
         pass
 
-    def wait(self, until_s: float, reply_expected: bool = False) -> bool:
+    def wait(self, until_s: float, reply_expected: bool = False, idle_work=None) -> bool:
         if math.isnan(until_s):
             raise ValueError("wait: until_s is NaN")
+        if idle_work is not None:
+            idle_work()                 # as the real clocks: once idle, before time moves
         self.waits += 1
         start, ran, got = self.t, False, False
         while not got:

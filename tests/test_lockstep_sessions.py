@@ -21,14 +21,13 @@ from pathlib import Path
 
 import pytest
 
+from tools.records import PER_RUN_FIELDS
 from tools.scenario import ClockSpec, load_scenario
 from tools.session import run_session
 
 FAULT = Path(__file__).parents[1] / "tools" / "scenarios" / "faults" / "bis-unplugged.toml"
 LOSS_START_S, LOSS_S = 450, 90
 HOLD_S, FALLBACK_AFTER_S = 15.0, 60.0
-# events.jsonl fields that name per-run paths, ports and wall-clock times (tools/records.py)
-PER_RUN_FIELDS = ("endpoints", "wall_s", "waited_s")
 
 
 def scenario(face: str, bis_mode: str = "binary", **clock):

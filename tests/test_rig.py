@@ -234,3 +234,6 @@ def test_bad_options_are_refused_before_anything_starts(tmp_path):
     out = subprocess.run([sys.executable, "-m", "tools.cli", "rig", "--can", "{not json"],
                          capture_output=True, text=True, timeout=30)
     assert out.returncode == 2 and "--can" in out.stderr
+    out = subprocess.run([sys.executable, "-m", "tools.cli", "rig", "--window-limit", "2"],
+                         capture_output=True, text=True, timeout=30)
+    assert out.returncode == 2 and "--window-limit is gone" in out.stderr and "--hang-guard" in out.stderr

@@ -17,17 +17,20 @@ def register_study(studies) -> None:
         "faults", help="every fault scenario x AMCNFC/PID/event-PID x patients 13 and 9, each a "
                        "lockstep bus session; then report.md with each expected outcome checked",
         description="Run each fault scenario of tools/scenarios/faults/ (or --scenarios DIR) with "
-                    "each controller on each patient, in parallel, then write report.md in the "
+                    "each controller on each patient (a BIS-loss fault on both pump faces, CAN and "
+                    "Asena serial), in parallel, then write report.md in the "
                     "output folder: per fault, who detected it and after how long, the supervisor's "
                     "decisions, BIS and rate during and after, recovery, alarms, whether the record "
-                    "is complete, and PASS/FAIL for each expectation written in the scenario. Exit "
+                    "is complete, PASS/FAIL for each expectation written in the scenario, and for BIS "
+                    "loss the hold and fallback times on both faces side by side. Exit "
                     "status: 0 when every session completed (failed expectations are reported, not "
                     "an error; see --strict), 1 if a session did not complete.")
     p.add_argument("--out", metavar="DIR", help="the study folder (default studies/faults-YYYYmmdd-HHMMSS)")
     p.add_argument("--jobs", metavar="N", type=int, default=None,
                    help=f"sessions run at once (default: the machine's CPUs, {os.cpu_count()})")
     p.add_argument("--quick", action="store_true",
-                   help="a few faults on patient 13 with the three controllers (for tests)")
+                   help="a few faults on patient 13 with the three controllers, bis-unplugged on "
+                        "both pump faces (for tests)")
     p.add_argument("--scenarios", metavar="DIR",
                    help="a folder of fault scenarios (*.toml) instead of tools/scenarios/faults")
     p.add_argument("--strict", action="store_true", help="exit 1 also when an expectation failed")

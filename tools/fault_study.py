@@ -19,10 +19,28 @@ Choices, stated once:
   of PATIENTS. The algorithm seed is derived from FAULT_STUDY_SEED and the
   patient (tools.scenario.derive_seed), so the three controllers meet the
   same fault on the same patient, and the same study gives the same records.
-- Session names: FAULT-ALGORITHM-pNN (FAULT is the file's name), e.g.
-  `occlusion-pid-p09`.
+- BIS-loss faults run on both pump faces (issue 12): a file whose every
+  event is a BIS-loss fault (BIS_LOSS_KINDS: bis_unplugged, sensor_off,
+  lead_off, bis_monitor_killed; and serial_loss on port "bis" at rate 1.0,
+  the BIS line dead) runs on the CAN pump and on the Asena serial pump,
+  whatever face the file names; everything else of the file (events,
+  expectations, seeds) is the same on both, so the two runs differ only in
+  the pump's face. Other faults run on the file's face only.
+- Session names: FAULT-ALGORITHM-pNN on the file's own face (FAULT is the
+  file's name), e.g. `occlusion-pid-p09`; FAULT-FACE-ALGORITHM-pNN for the
+  twin on the other face (FACE `can` or `serial`), e.g.
+  `bis-unplugged-serial-amcnfc-p13` for bis-unplugged.toml (a CAN file) on
+  the Asena pump. In the report the twin is a fault of its own
+  (`## bis-unplugged-serial`), and the section "BIS loss on both pump faces"
+  sets each twin beside its file's run: the first `hold_started` and
+  `fallback_started` of the controller (controller.jsonl, rig's clock) on
+  each face, their differences (serial - CAN) and whether they agree within
+  one tick (TICK_S, 1 s; an event absent on both faces agrees, absent on one
+  does not). A twin's name that is also a file's is refused (ScenarioError).
 - --quick: QUICK_FAULTS on patient 13 with the three controllers, for the
   tests (under a minute with 2 jobs); the expectations are the same files'.
+  bis-unplugged is among them, so the quick study runs a BIS-loss fault on
+  both faces (hold and fallback) too.
 - The study is run by tools/study.py's run_study (parallel sessions, progress
   line, study.json); the report is this module's build_fault_report (it
   replaces the paper study's report.md that run_study writes).
@@ -62,10 +80,17 @@ FAULT_STUDY_SEED = 7
 CONTROLLERS = ("amcnfc", "pid", "event-pid")
 CONTROLLER_LABELS = {"amcnfc": "AMCNFC", "pid": "PID", "event-pid": "event-PID"}
 PATIENTS = (13, 9)                 # the nominal patient and the paper's most sensitive one
-QUICK_FAULTS = ("sensor-off", "can-frame-loss", "occlusion")
+QUICK_FAULTS = ("bis-unplugged", "can-frame-loss", "occlusion")
 QUICK_PATIENTS = (13,)
 ONE_OFF_SPAN_S = 30.0
 AFTER_SPAN_S = 60.0
+FACES = ("can", "serial")
+FACE_LABELS = {"can": "CAN", "serial": "serial"}
+# faults that silence the BIS monitor (the pump is untouched), run on both pump faces;
+# serial_loss on port "bis" counts at rate 1.0 (the line dead, bis_loss_event)
+BIS_LOSS_KINDS = ("bis_unplugged", "sensor_off", "lead_off", "bis_monitor_killed")
+BIS_LOSS_EVENTS = ("hold_started", "fallback_started")   # the controller's, compared between faces
+TICK_S = 1.0
 CHECK_ORDER = ("detected_by", "within_s", "decision", "pump_state", "alarms", "recovered_within_s",
                "record_complete")
 CHECK_LABELS = {"detected_by": "detected by", "within_s": "within", "decision": "decision",
@@ -94,11 +119,38 @@ def load_fault_scenario(path: str | Path) -> Scenario:
     return scenario
 
 
-def study_session(base: Scenario, fault: str, algorithm: str, patient: int) -> Scenario:
-    """One session: a fault scenario with the study's controller and patient."""
+def bis_loss_event(event) -> bool:
+    """A fault that silences the BIS monitor and nothing else (see the module docstring)."""
+    if event.kind in BIS_LOSS_KINDS:
+        return True
+    return (event.kind == "serial_loss" and event.param("port") == "bis"
+            and (event.param("rate") or 0.0) >= 1.0)
+
+
+def bis_loss_scenario(scenario: Scenario) -> bool:
+    """Every event of the scenario is a BIS-loss fault: it runs on both pump faces."""
+    return bool(scenario.events) and all(bis_loss_event(e) for e in scenario.events)
+
+
+def scenario_faces(scenario: Scenario) -> tuple[str, ...]:
+    """The pump faces a fault scenario runs on: its own first, then the other for BIS loss."""
+    own = scenario.pump.face
+    if not bis_loss_scenario(scenario):
+        return (own,)
+    return (own,) + tuple(f for f in FACES if f != own)
+
+
+def study_session(base: Scenario, fault: str, algorithm: str, patient: int,
+                  face: str | None = None) -> Scenario:
+    """One session: a fault scenario with the study's controller and patient, on the
+    file's pump face, or on `face` (the twin: FAULT-FACE-ALGORITHM-pNN)."""
+    twin = face is not None and face != base.pump.face
+    label = f"{fault}-{face}" if twin else fault
+    where = f", {FACE_LABELS[face]} pump" if twin else ""
     return replace(
-        base, name=f"{fault}-{algorithm}-p{patient:02d}",
-        description=f"{base.description} ({CONTROLLER_LABELS[algorithm]}, patient {patient})",
+        base, name=f"{label}-{algorithm}-p{patient:02d}",
+        description=f"{base.description} ({CONTROLLER_LABELS[algorithm]}, patient {patient}{where})",
+        pump=replace(base.pump, face=face) if twin else base.pump,
         patient=PatientSpec(table=patient),
         algorithm=AlgorithmSpec(name=algorithm,
                                 seed=derive_seed(FAULT_STUDY_SEED, f"algorithm/p{patient:02d}"),
@@ -108,9 +160,10 @@ def study_session(base: Scenario, fault: str, algorithm: str, patient: int) -> S
 
 def fault_study_scenarios(quick: bool = False, folder: str | Path | None = None,
                           controllers=CONTROLLERS, patients=None) -> list[Scenario]:
-    """Every fault scenario x controller x patient, in report order (fault, controller,
-    patient). quick: QUICK_FAULTS on QUICK_PATIENTS (those of the folder's files; all its
-    files when it holds none of them)."""
+    """Every fault scenario x face x controller x patient, in report order (fault, face:
+    the file's first, controller, patient); a BIS-loss fault on both pump faces, any
+    other on the file's. quick: QUICK_FAULTS on QUICK_PATIENTS (those of the folder's
+    files; all its files when it holds none of them)."""
     files = fault_scenario_files(folder)
     if not files:
         raise ScenarioError(f"{folder or FAULTS_DIR}: no fault scenarios (*.toml)")
@@ -119,11 +172,17 @@ def fault_study_scenarios(quick: bool = False, folder: str | Path | None = None,
         files = chosen or files
     patients = patients if patients is not None else (QUICK_PATIENTS if quick else PATIENTS)
     out = []
+    stems = {p.stem for p in files}
     for path in files:
         base = load_fault_scenario(path)
-        for algorithm in controllers:
-            for patient in patients:
-                out.append(study_session(base, path.stem, algorithm, patient))
+        for face in scenario_faces(base):
+            if face != base.pump.face and f"{path.stem}-{face}" in stems:
+                raise ScenarioError(f"{path}: a BIS-loss fault also runs on the {face} pump face as "
+                                    f"{path.stem}-{face}, which is also the name of "
+                                    f"{path.stem}-{face}.toml: rename one of them")
+            for algorithm in controllers:
+                for patient in patients:
+                    out.append(study_session(base, path.stem, algorithm, patient, face))
     return out
 
 
@@ -186,6 +245,11 @@ class FaultRow:
     after: Window | None
     checks: list[CheckResult]
     problems: list[str]
+    face: str | None = None        # the pump's face in the session's scenario.toml (can, serial)
+    twin_of: str | None = None     # a BIS-loss fault on the other face: the file's name (FAULT)
+    # a BIS-loss fault: the controller's first hold_started / fallback_started in the fault's
+    # window (rig's clock, s; None: not in the record); None for other faults
+    bis_events: dict | None = None
 
     @property
     def passed(self) -> int:
@@ -213,6 +277,47 @@ def _session_status(folder: Path, entry: dict | None) -> tuple[str, list[str]]:
     if end is None:
         return "unknown", ["no session_end in events.jsonl"]
     return str(end.get("status", "unknown")), [str(p) for p in end.get("problems", [])]
+
+
+_TWIN_SUFFIX = re.compile(r", (" + "|".join(FACE_LABELS.values()) + r") pump\)$")
+
+
+def _twin_of(fault: str, scenario: Scenario) -> str | None:
+    """The fault file a twin session ran (study_session's name and description say so)."""
+    face = scenario.pump.face
+    if _TWIN_SUFFIX.search(scenario.description) and fault.endswith(f"-{face}"):
+        return fault[:-len(face) - 1]
+    return None
+
+
+def _controller_event_times(folder: Path) -> list[tuple[float, str]]:
+    """(t_s, event) of every supervisor change in controller.jsonl, in the log's order."""
+    out = []
+    try:
+        text = (folder / "controller.jsonl").read_text()
+    except OSError:
+        return out
+    for line in text.splitlines():
+        if '"event"' not in line:
+            continue
+        try:
+            record = json.loads(line)
+        except ValueError:
+            continue
+        if (isinstance(record, dict) and record.get("kind") == "event"
+                and isinstance(record.get("t_s"), (int, float))):
+            out.append((float(record["t_s"]), str(record.get("event"))))
+    return out
+
+
+def first_bis_loss_events(changes: list[tuple[float, str]], start_s: float,
+                          end_s: float = math.inf) -> dict[str, float | None]:
+    """The first hold_started and fallback_started in [start_s, end_s) (None: none)."""
+    first: dict[str, float | None] = {name: None for name in BIS_LOSS_EVENTS}
+    for t_s, event in changes:
+        if event in first and first[event] is None and start_s <= t_s < end_s:
+            first[event] = t_s
+    return first
 
 
 def _split_name(name: str, scenario: Scenario | None) -> tuple[str, str, int | None]:
@@ -280,6 +385,9 @@ def load_session_rows(name: str, folder: Path | None, entry: dict | None) -> lis
         trend = read_trend(folder / "trend.csv")
     except (OSError, ValueError):
         trend = {}      # the outcomes say the record is incomplete
+    twin_of = _twin_of(fault, scenario)
+    changes = (_controller_event_times(folder)
+               if any(bis_loss_event(e) for e in scenario.events) else [])
     rows = []
     for outcome in outcomes:
         event = scenario.events[outcome.index]
@@ -287,8 +395,13 @@ def load_session_rows(name: str, folder: Path | None, entry: dict | None) -> lis
         during = _window(trend, t0, t1)
         after = _window(trend, t1, min(t1 + AFTER_SPAN_S, scenario.duration_s))
         checks = check_outcome(event, outcome) if event.expect is not None else []
+        bis_events = None
+        if bis_loss_event(event):
+            later = [e.t_s for e in scenario.events[outcome.index + 1:] if e.t_s > event.t_s]
+            bis_events = first_bis_loss_events(changes, t0, min(later, default=math.inf))
         rows.append(FaultRow(name, fault, algorithm, patient, status, outcome.index, event.kind,
-                             outcome, during, after, checks, list(problems)))
+                             outcome, during, after, checks, list(problems), scenario.pump.face,
+                             twin_of, bis_events))
     return rows
 
 
@@ -357,13 +470,14 @@ def write_fault_report(study_dir: Path, info: dict, rows: list[FaultRow]) -> Pat
     lines = ["# Fault study: each fault against each controller", "",
              "Each fault of tools/scenarios/faults/ (one file each, with the outcome expected of it "
              "and why) is injected into a lockstep session through the bus, once per controller and "
-             "patient. Everything below is computed from the study's records alone by "
+             "patient (a BIS-loss fault on both pump faces, CAN and Asena serial). Everything below is computed from the study's records alone by "
              "tools/fault_study.py (`build_fault_report`): each session's `scenario.toml` (the fault "
              "and its `[events.expect]`), `trend.csv`, `events.jsonl`, `controller.jsonl`, and "
              "`study.json`; how each observation is measured is tools/faults_check.py's.", ""]
     if info.get("quick"):
         lines += ["**Quick study** (`--quick`): a few faults on one patient, for the tests.", ""]
     lines += _summary_section(rows, summary)
+    lines += bis_loss_section(rows)
     lines += _reading_section()
     by_fault: dict[str, list[FaultRow]] = {}
     for row in rows:
@@ -382,13 +496,18 @@ def _label(row: FaultRow) -> str:
 
 def _summary_section(rows: list[FaultRow], summary: Summary) -> list[str]:
     faults = list(dict.fromkeys(r.fault for r in rows))
+    files = list(dict.fromkeys(r.fault for r in rows if r.twin_of is None))
+    twins = list(dict.fromkeys(r.fault for r in rows if r.twin_of is not None))
     controllers = [c for c in CONTROLLERS if any(r.algorithm == c for r in rows)]
     patients = sorted({r.patient for r in rows if r.patient is not None},
                       key=lambda p: (PATIENTS.index(p) if p in PATIENTS else len(PATIENTS), p))
-    text = (f"{summary.sessions} sessions: {len(faults)} faults x {len(controllers)} controllers "
-            f"({', '.join(CONTROLLER_LABELS[c] for c in controllers)}) x patients "
-            f"{', '.join(str(p) for p in patients) or '-'}. "
-            f"**{summary.passed} of {summary.checks} expectations passed, {len(summary.failed)} failed.**")
+    text = (f"{summary.sessions} sessions: {len(files)} faults x {len(controllers)} controllers "
+            f"({', '.join(CONTROLLER_LABELS.get(c, c) for c in controllers)}) x patients "
+            f"{', '.join(str(p) for p in patients) or '-'}"
+            + (f", and {len(twins)} BIS-loss fault{'s' if len(twins) != 1 else ''} on the other pump "
+               f"face too" if twins else "")
+            + f". **{summary.passed} of {summary.checks} expectations passed, "
+              f"{len(summary.failed)} failed.**")
     if summary.incomplete_sessions:
         text += (f" {len(summary.incomplete_sessions)} sessions did not complete: "
                  + ", ".join(summary.incomplete_sessions) + ".")
@@ -420,6 +539,98 @@ def _summary_section(rows: list[FaultRow], summary: Summary) -> list[str]:
                 lines.append(f"- {r.session}: {r.status}" + (f" ({'; '.join(r.problems)})" if r.problems else ""))
         lines.append("")
     return lines
+
+
+def _time(t_s: float | None) -> str:
+    return "-" if t_s is None else f"{t_s:g}"
+
+
+def _agreement(pair: dict[str, FaultRow]) -> tuple[bool, list[str], dict[str, float | None]]:
+    """Whether the faces agree on every BIS-loss event, what differs, and serial - CAN."""
+    differences: dict[str, float | None] = {}
+    problems = []
+    missing = [f for f in FACES if f not in pair or pair[f].bis_events is None
+               or pair[f].status != "completed"]
+    for face in missing:
+        problems.append(f"no completed {FACE_LABELS[face]} run")
+    for event in BIS_LOSS_EVENTS:
+        times = {f: (pair[f].bis_events or {}).get(event) if f in pair else None for f in FACES}
+        differences[event] = None
+        name = event.removesuffix("_started")
+        if missing:
+            continue
+        if times["can"] is not None and times["serial"] is not None:
+            differences[event] = times["serial"] - times["can"]
+            if abs(differences[event]) > TICK_S + 1e-9:
+                problems.append(f"{name} {abs(differences[event]):g} s apart")
+        elif (times["can"] is None) != (times["serial"] is None):
+            only = "can" if times["can"] is not None else "serial"
+            problems.append(f"{name} on {FACE_LABELS[only]} only")
+    return not problems, problems, differences
+
+
+def bis_loss_pairs(rows: list[FaultRow]) -> dict[tuple, dict[str, FaultRow]]:
+    """The BIS-loss fault rows by (fault file, controller, patient, event), face -> row."""
+    pairs: dict[tuple, dict[str, FaultRow]] = {}
+    for row in rows:
+        if row.bis_events is None or row.face is None:
+            continue
+        key = (row.twin_of or row.fault, row.algorithm, row.patient, row.event_index)
+        pairs.setdefault(key, {})[row.face] = row
+    return dict(sorted(pairs.items(), key=lambda kv: _pair_order(kv[0])))
+
+
+def _pair_order(key: tuple) -> tuple:
+    fault, algorithm, patient, index = key
+    order = {a: i for i, a in enumerate(CONTROLLERS)}
+    patient_order = {p: i for i, p in enumerate(PATIENTS)}
+    return (fault, order.get(algorithm, len(order)), algorithm,
+            patient_order.get(patient, len(patient_order)), patient or 0, index)
+
+
+def bis_loss_section(rows: list[FaultRow]) -> list[str]:
+    """BIS loss on both pump faces: for each BIS-loss fault x controller x patient, the
+    controller's first hold_started and fallback_started on the CAN and on the serial
+    pump, serial - CAN, and whether they agree within one tick. [] without BIS loss."""
+    pairs = bis_loss_pairs(rows)
+    if not pairs:
+        return []
+    verdicts = {key: _agreement(pair) for key, pair in pairs.items()}
+    agree = sum(ok for ok, _, _ in verdicts.values())
+    lines = ["## BIS loss on both pump faces", "",
+             "Each BIS-loss fault (the BIS monitor silenced, the pump untouched) runs on the CAN pump "
+             "and on the Asena serial pump, the same fault file otherwise (the twin on the other "
+             "face is the session named FAULT-FACE-ALGORITHM-pNN). The controller's hold and "
+             "fallback policy counts from the last valid BIS sample on the one simulation clock, so "
+             "its first `hold_started` and `fallback_started` (controller.jsonl, rig's clock, s) "
+             "should come at the same times on both faces. **Δ**: serial - CAN; the faces agree "
+             f"when every Δ is within one tick ({TICK_S:g} s) and an event absent on one face is "
+             "absent on the other (a fault shorter than fallback_after_s has no fallback).", "",
+             f"**{agree} of {len(pairs)} agree within one tick ({TICK_S:g} s)"
+             + (".**" if agree == len(pairs) else
+                f"; {len(pairs) - agree} do not:** "
+                + "; ".join(f"{fault} {CONTROLLER_LABELS.get(a, a)} p{'-' if p is None else p}"
+                            for (fault, a, p, _), (ok, _, _) in verdicts.items() if not ok) + "."), "",
+             "Hold and fallback:", ""]
+    header = ["fault", "controller", "patient", "fault at s", "hold CAN s", "hold serial s", "Δ hold s",
+              "fallback CAN s", "fallback serial s", "Δ fallback s", "within one tick"]
+    lines += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    multi = {k[0] for k in pairs if k[3] != 0}
+    for key, pair in pairs.items():
+        fault, algorithm, patient, index = key
+        ok, problems, differences = verdicts[key]
+        times = {f: pair[f].bis_events if f in pair else None for f in FACES}
+        first = pair.get("can") or pair.get("serial")
+        start = first.outcome.started_t_s if first.outcome is not None else None
+        cells = [fault + (f" (e{index})" if fault in multi else ""),
+                 CONTROLLER_LABELS.get(algorithm, algorithm), "-" if patient is None else str(patient),
+                 _time(start)]
+        for event in BIS_LOSS_EVENTS:
+            cells += [_time((times["can"] or {}).get(event)), _time((times["serial"] or {}).get(event)),
+                      "-" if differences[event] is None else f"{differences[event]:+g}"]
+        cells.append("yes" if ok else "**no**: " + "; ".join(problems))
+        lines.append("| " + " | ".join(cells) + " |")
+    return lines + [""]
 
 
 def _reading_section() -> list[str]:
@@ -558,10 +769,15 @@ def _fault_section(study_dir: Path, fault: str, rows: list[FaultRow]) -> list[st
         except (OSError, ScenarioError):
             scenario = None
     if scenario is not None:
-        what = re.sub(r" \([^()]*, patient \d+\)$", "", scenario.description)  # study_session's suffix
+        what = re.sub(r" \([^()]*, patient \d+(, \w+ pump)?\)$", "",
+                      scenario.description)  # study_session's suffix
         lines += [f"{what}. {scenario.pump.face.upper() if scenario.pump.face == 'can' else 'Asena'} "
                   f"pump, {scenario.bis.mode} BIS, lockstep; {scenario.induction_s:g} s lead-in, "
                   f"{scenario.duration_s:g} s in all.", ""]
+        if first.twin_of is not None:
+            lines += [f"The twin of [{first.twin_of}](#{first.twin_of}) on the "
+                      f"{'Asena serial' if first.face == 'serial' else first.face.upper()} pump: a "
+                      f"BIS-loss fault runs on both pump faces (see \"BIS loss on both pump faces\").", ""]
         for i, event in enumerate(scenario.events):
             lines.append(f"- e{i}: {_fault_text(event)}" + (f": {event.note}" if event.note else "") + ".")
             lines.append(f"  **Expected**: {expect_text(event)}.")

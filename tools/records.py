@@ -16,6 +16,15 @@ writer ends every row with one, so an unterminated last line is incomplete by
 definition and is dropped (a truncated number cannot be told from a whole one).
 A row in the middle with the wrong number of fields is a damaged file: that
 raises ValueError naming the line.
+
+What differs run to run. A lockstep session (the clock channel's barrier,
+protocol/spec/clock.md) gives the same trend.csv, byte for byte, whatever the
+machine's load, and the same events.jsonl except the fields of PER_RUN_FIELDS:
+`endpoints` (rig_open: the run's temporary paths and ports), `wall_s` (rig_end,
+session_end: wall-clock durations) and `waited_s` (session_continue: how long a
+controller kill's hold waited for the session). controller.jsonl carries
+`wall_s` on every record (time.time(), for latency studies), and its
+controller_start the settings as given.
 """
 from __future__ import annotations
 
@@ -36,6 +45,8 @@ TREND_COLUMNS = (
 STRING_COLUMNS = frozenset({"phase", "alarms"})
 
 Trend = dict[str, np.ndarray]
+# events.jsonl fields that name per-run paths, ports and wall-clock times (see the docstring)
+PER_RUN_FIELDS = ("endpoints", "wall_s", "waited_s")
 
 
 def read_trend(path: str | Path) -> Trend:

@@ -8,6 +8,8 @@ The session folder (DESIGN.md, "The record of a session"):
   can.log            the CAN traffic (candump format), with the CAN pump
   bis-serial.bin, pump-serial.bin   raw serial captures
   controller.jsonl   every sample, command, reply and decision of the controller
+(lockstep: the same seed gives the same trend.csv and events.jsonl, but for the
+per-run fields tools/records.py lists)
   rig.log, controller.stderr.log    the processes' own diagnostics
   metrics.json       per scored phase
   session.png        BIS and infusion rate against time
@@ -140,9 +142,12 @@ class _ControllerKills:
     following that file, kills the controller (SIGKILL) and tells the rig to
     go on (`continue` on its control endpoint). At `restart_after_s` of
     simulation time the rig writes `fault_end` and holds again; the session
-    starts a new controller and says `continue` once it has connected
-    (`pump_connected` in controller.jsonl), so the record does not depend on
-    how long a process takes to start.
+    starts a new controller. In lockstep the rig itself goes on once the new
+    controller has joined its clock and waits for time (the barrier then
+    holds every instant until the newcomer is done with it); in realtime the
+    session says `continue` once it has connected (`pump_connected` in
+    controller.jsonl). Either way the record does not depend on how long a
+    process takes to start.
     """
 
     def __init__(self, out_dir: Path, endpoints: Path, controller: _Controller, problems: list[str]):
