@@ -371,11 +371,7 @@ class LockstepClock(_Joined):
         """The clock's messages first (a Time is queued before the new instant's first byte,
         so it is seen before them), then every channel; whether input came."""
         before = self._reads()
-        if events or self._backlog:
-            # Always, not only when the socket is among the events: poll looks at its
-            # descriptors one after the other, so it can see a device's byte that came after
-            # the Time on the socket and miss the Time (measured: once in 20 000 instants).
-            # The Time is in the socket by then: a read now finds it.
+        if self._backlog or any(fd == self._sock_fd for fd, _ in events):
             self._take_messages()            # the instant's outputs may be read here
         got = self._drain_fds(events) | self._drain_unpolled()
         return got or self._reads() != before
@@ -388,8 +384,17 @@ class LockstepClock(_Joined):
         grace = reply_expected
         while True:
             if not self._awaiting:           # else what came waits for its instant's Outputs
-                if got or self._now >= until_s:
-                    return got
+                if got:
+                    # Before acting on it, the socket once more: poll looks at its descriptors
+                    # one after the other, so it can see a device's byte and miss the Time
+                    # queued before it (measured: once in 20 000 instants). A read now finds
+                    # that Time, and the input then waits for its instant's Outputs.
+                    self._take_messages()
+                    if self._awaiting:
+                        continue
+                    return True
+                if self._now >= until_s:
+                    return False
                 if grace:                    # the reply comes within this instant: poll a moment
                     grace = False            # before telling the clock this end is idle
                     got = self._handle(self._events(REPLY_GRACE_S, block=False))
