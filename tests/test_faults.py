@@ -320,6 +320,18 @@ decision = "pump_silent"
 pump_state = "stopped"
 recovered_within_s = 5
 record_complete = true
+
+[[events]]
+t_s = 320
+kind = "bis_monitor_killed"
+duration_s = 10
+[events.expect]
+detected_by = "controller"
+within_s = 1
+pump_state = "infusing"
+alarms = []
+recovered_within_s = 3
+record_complete = true
 """
 
 SESSIONS = {"bis": BIS_SESSION, "bus": BUS_SESSION, "serial": SERIAL_SESSION}
@@ -472,7 +484,8 @@ def test_occlusion_is_acknowledged_by_the_nurse_after_it_ends(bus_session):
 
 # --- the Asena line -----------------------------------------------------------------------------
 
-@pytest.mark.parametrize("kind", ["serial_corruption", "serial_loss", "latency", "pump_power_loss"])
+@pytest.mark.parametrize("kind", ["serial_corruption", "serial_loss", "latency", "pump_power_loss",
+                                  "bis_monitor_killed"])
 def test_serial_session_fault_has_its_expected_outcome(serial_session, kind):
     assert_expected(serial_session, kind)
 
