@@ -135,6 +135,18 @@ def _controller_pid(log_path: Path) -> int | None:
     return None
 
 
+def _stamps(text: str) -> list:
+    """The t_s of every whole record in a piece of the controller's log (the first line may be
+    cut by the piece, the last by a write in progress)."""
+    out = []
+    for line in text.splitlines()[1:]:
+        try:
+            out.append(json.loads(line).get("t_s"))
+        except ValueError:
+            continue
+    return out
+
+
 def _stop_controller_at(out: Path, t_s: float, stopped_s: float, done: list):
     """In a thread: once the controller's log passes t_s, SIGSTOP it for stopped_s."""
     log = out / "controller.jsonl"
@@ -144,8 +156,7 @@ def _stop_controller_at(out: Path, t_s: float, stopped_s: float, done: list):
             tail = log.read_bytes()[-4000:].decode(errors="replace")
         except FileNotFoundError:
             tail = ""
-        stamps = [json.loads(x)["t_s"] for x in tail.splitlines()[1:] if x.startswith("{")]
-        if any(isinstance(t, (int, float)) and t >= t_s for t in stamps):
+        if any(isinstance(t, (int, float)) and t >= t_s for t in _stamps(tail)):
             pid = _controller_pid(log)
             if pid is not None:
                 os.kill(pid, signal.SIGSTOP)
