@@ -33,7 +33,6 @@ record does not depend on it, only the number of messages.
 from __future__ import annotations
 
 import math
-import os
 import select
 import socket
 import struct
