@@ -9,7 +9,10 @@ algorithm and its settings, the supervisor's (`--setting supervisor.hold_s=20`)
 and loop's (`--setting loop.rig_gone_after_s=60`) settings, the endpoints file
 (waited for: the rig writes it once its ports are open) and the fields the
 chosen pump needs. The controller reads the drug concentration from the pump,
-never from the endpoints file. Ends with exit 0 on SIGINT/SIGTERM or when the
+never from the endpoints file. It joins the rig's clock (the endpoints file's
+`clock`, protocol/spec/clock.md: lockstep or realtime, the rig says which) and
+keeps every timer on it; without one it keeps its own monotonic clock, as in
+front of real devices. Ends with exit 0 on SIGINT/SIGTERM or when the
 rig has gone (controller/loop.py), 1 when a device cannot be brought up or
 the loop fails.
 """
