@@ -56,7 +56,6 @@ attempt), and re-sends the start request. Never imports emulators/.
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import dataclass
 
 import serial
@@ -76,6 +75,8 @@ REOPEN_WAIT_S = 5.0          # how long reopen() keeps trying by default
 RETRY_EVERY_S = 0.05         # reopen(): one attempt to open the path this often
 MAX_READ_PER_CALL = 65536    # bytes drained per read_samples pass (bounds one call's work)
 SEQ_MODULO = 65536
+WRITE_WAIT_S = 1.0           # wall: how long a request may wait for room in the port (an I/O guard)
+STOP_WRITE_WAIT_S = 0.1      # wall: the same for the stop request at close (best effort)
 
 
 class BisPortLost(Exception):
@@ -203,7 +204,7 @@ class BisClient:
             stop = (self._request(bb.HostRequest.stop_processed_vars()) if self.mode == "binary"
                     else ba.encode_command(ba.Command.STOP_ALL))
             try:
-                self._port.write(stop, time.monotonic() + 0.1)
+                self._port.write(stop, STOP_WRITE_WAIT_S)
             except (serial.SerialException, OSError):
                 pass
         self._drop_port()
@@ -227,8 +228,8 @@ class BisClient:
         if self._ser is None:
             raise BisPortLost(self.port, "not open (connect() or reopen())")
         try:
-            if not self._port.write(data, time.monotonic() + 1.0):
-                raise OSError("the port did not take the request within 1 s")
+            if not self._port.write(data, WRITE_WAIT_S):
+                raise OSError(f"the port did not take the request within {WRITE_WAIT_S:g} s")
         except (serial.SerialException, OSError) as error:
             self._drop_port()
             raise BisPortLost(self.port, f"write failed: {error} (monitor restarted? reopen())") from error
@@ -263,7 +264,7 @@ class BisClient:
         total = 0
         while total < MAX_READ_PER_CALL and self._port is not None:
             try:
-                data = self._port.read(None)      # what is there, without waiting
+                data = self._port.read()          # what is there, without waiting
             except (serial.SerialException, OSError) as error:
                 self._drop_port()
                 self._pending_loss = BisPortLost(

@@ -47,7 +47,7 @@ Use, one control cycle per SYNC:
 - A silent pump: `pump_alive(now_sync)` is False once no heartbeat has been
   seen for more than `pump_timeout_syncs` SYNCs (default: two producer periods
   + 1, i.e. 3 SYNCs = 3 s of bus time with the pump's 1000 ms). If the SYNCs
-  stop too, `wait_sync` returns None after its wall-clock timeout; if the
+  stop too, `wait_sync` returns None after its timeout (of the clock); if the
   bus's connection is closed (the rig ended: EOF on the socketcand socket) it
   returns None at once, and then after at most DEAD_BUS_WAIT_S per call
   (`bus_closed` tells it).
@@ -66,7 +66,6 @@ import select
 import socket
 import struct
 import threading
-import time
 from collections import deque
 from dataclasses import dataclass
 
@@ -89,7 +88,7 @@ SYNC_PERIOD_S = 1.0          # simulation seconds per SYNC (the rig's Ts)
 DEFAULT_BOOTUP_WAIT_S = 10.0
 DEFAULT_SDO_TIMEOUT_S = 1.0
 DEFAULT_STATUS_WAIT_S = 0.05
-DEAD_BUS_WAIT_S = 0.1        # wall: one wait_sync on a closed bus (no spinning, no long block)
+DEAD_BUS_WAIT_S = 0.1        # clock s: one wait_sync on a closed bus (no spinning, no long block)
 MAX_FRAMES_PER_BATCH = 256   # frames handed on per turn at the bus before waiters look again
 SOCKETCAND_RECV_BYTES = 65536
 SOCKETCAND_MAX_PARTIAL = 200  # chars of an unfinished "< ... >" kept (python-can's limit)
@@ -485,7 +484,7 @@ class CanopenPumpClient:
         return self._sync_count
 
     def wait_sync(self, timeout_s: float) -> int | None:
-        """Wait for the next SYNC; return its count, or None after timeout_s (wall clock).
+        """Wait for the next SYNC; return its count, or None after timeout_s (of the clock).
 
         The frames are read here, in this thread. If the loop fell behind, the
         newest SYNC that has arrived is returned (the others are counted in
@@ -496,8 +495,8 @@ class CanopenPumpClient:
         most DEAD_BUS_WAIT_S.
         """
         self._flush_heartbeat()          # the last cycle sent no RPDO: its heartbeat goes now
-        if self._bus_closed:
-            time.sleep(max(0.0, min(timeout_s, DEAD_BUS_WAIT_S)))
+        if self._bus_closed:             # no frame will come: wait a little (on the clock), no spin
+            self.clock.wait(self.clock.now() + min(timeout_s, DEAD_BUS_WAIT_S))
             return None
         if not self._run_bus_until(self._new_sync, timeout_s):
             return None
@@ -751,12 +750,12 @@ class CanopenPumpClient:
             if self._bus_closed or not self._take_turn():
                 return 0
         try:
-            return self._read_batch(0.0)
+            return self._read_batch()
         finally:
             self._end_turn()
 
     def _run_bus_until(self, done, timeout_s: float) -> bool:
-        """Read and hand on frames until done() or timeout_s (wall); returns done().
+        """Read and hand on frames until done() or timeout_s (of the clock); returns done().
 
         One thread reads at a time; the others wait and look at done() again
         after each batch it handed on (their frames are the same stream)."""
@@ -780,7 +779,7 @@ class CanopenPumpClient:
             try:
                 if not self._frames and not done():
                     clock.wait(deadline, reply_expected=True)    # drains the bus (poll)
-                self._read_batch(0.0)
+                self._read_batch()
             finally:
                 self._end_turn()
 
@@ -804,13 +803,13 @@ class CanopenPumpClient:
                 if self._bus_waiters:
                     self._bus_cond.notify_all()
 
-    def _read_batch(self, timeout_s: float) -> int:
+    def _read_batch(self) -> int:
         """The frames that have arrived, waiting at most timeout_s for the first; handed
         on in bus order to the network's subscribers (canopen's Network.notify, as its
         MessageListener does), at most MAX_FRAMES_PER_BATCH; how many."""
         frames = self._frames
         if not frames:
-            self._receive(timeout_s)
+            self._receive()
         count = 0
         notify = self.network.notify
         while frames and count < MAX_FRAMES_PER_BATCH:
@@ -822,37 +821,29 @@ class CanopenPumpClient:
                 log.exception("handling CAN frame 0x%X", can_id)
         return count
 
-    def _receive(self, timeout_s: float) -> None:
-        """Into self._frames: what the bus holds, waiting at most timeout_s for a frame
-        (at once, and then at most DEAD_BUS_WAIT_S per call, when it closed)."""
+    def _receive(self) -> None:
+        """Into self._frames: what the bus holds now (never waits: the clock does)."""
         bus = self.network.bus
         if bus is None or self._bus_closed:
             self._bus_closed = True
             return
         reader = self._socketcand
         if reader is None:
-            self._receive_python_can(bus, timeout_s)
+            self._receive_python_can(bus)
             return
-        deadline = time.monotonic() + timeout_s
-        while True:
-            frames = reader.read(timeout_s)
-            if frames:
-                self._counts.read += len(frames)
-            if frames is None:
-                if not self._bus_closed:
-                    log.warning("CAN bus closed by the other end (%s)", bus.channel_info)
-                self._bus_closed = True
-                return
-            if frames:
-                self._frames.extend(frames)
-                return
-            timeout_s = deadline - time.monotonic()   # part of a frame came: wait for the rest
-            if timeout_s <= 0:
-                return
+        frames = reader.read(0.0)
+        if frames is None:
+            if not self._bus_closed:
+                log.warning("CAN bus closed by the other end (%s)", bus.channel_info)
+            self._bus_closed = True
+            self.clock.unwatch(self._counts)   # no frame will come: nothing to wait on
+        elif frames:
+            self._counts.read += len(frames)
+            self._frames.extend(frames)
 
-    def _receive_python_can(self, bus, timeout_s: float) -> None:
+    def _receive_python_can(self, bus) -> None:
         try:
-            msg = bus.recv(timeout_s)
+            msg = bus.recv(0.0)
             while msg is not None:
                 self._counts.read += 1
                 if not (msg.is_error_frame or msg.is_remote_frame):   # as canopen's MessageListener
@@ -864,7 +855,6 @@ class CanopenPumpClient:
             self.stats["bus_errors"] += 1
             if self.stats["bus_errors"] in (1, 100):
                 log.warning("CAN receive failed: %s", error)
-            time.sleep(0.001)   # a failing bus: no busy loop
 
     def _read_sdo_response(self) -> bytes:
         """canopen's SdoClient.read_response, reading the bus in this thread while it waits."""

@@ -55,7 +55,6 @@ Never imports emulators/.
 """
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass
 
 import serial
@@ -299,7 +298,7 @@ class AsenaPumpClient:
         deadline = self.clock.now() + self.reply_timeout_s
         try:
             self._discard_stale()
-            if not self._port.write(a.encode_command(command), time.monotonic() + WRITE_WAIT_S):
+            if not self._port.write(a.encode_command(command), WRITE_WAIT_S):
                 return False
         except (serial.SerialException, OSError):
             return False
@@ -415,7 +414,7 @@ class AsenaPumpClient:
                 else:
                     deadline = self.clock.now() + self.reply_timeout_s
                     self._discard_stale()
-                    sent = self._port.write(frame, time.monotonic() + WRITE_WAIT_S)
+                    sent = self._port.write(frame, WRITE_WAIT_S)
                 reply = self._await_reply(command.NAME, deadline) if sent else None
             except (serial.SerialException, OSError) as error:
                 self._lost(error)
@@ -432,7 +431,7 @@ class AsenaPumpClient:
         if self._port is None:
             return False
         try:
-            data = self._port.read(None)
+            data = self._port.read()
         except (serial.SerialException, OSError):
             self._frames.append(None)        # the next exchange raises PumpPortLost
             self.clock.unwatch(self._counts)

@@ -2,14 +2,14 @@
 descriptor where it has one (a tty: a pty, a USB adapter), else through pyserial.
 
     port = wrap(ser, channel)      # ser: an open pyserial port (timeout 0); channel: its counts
-    data = port.read(None)         # what is there now, b"" if nothing
-    data = port.read(deadline)     # waiting until `deadline` (monotonic) for the first byte
-    port.write(data, deadline)     # False: the device would not take it in time
+    data = port.read()             # what is there now, b"" if nothing (never waits)
+    port.write(data, wait_s)       # False: the device would not take it within wait_s
 
 Both raise OSError / serial.SerialException when the device has gone. The bytes
 read and written are counted on `channel` (protocol.clock.Channel), which the
 clock's lockstep barrier compares with the other end's counts; waiting for
-input on simulation time is the clock's (protocol/clock.py), not this module's.
+input is the clock's (protocol/clock.py), not this module's. The one wait here
+is a write's, for room in the port: the line's own time, so the wall clock.
 """
 from __future__ import annotations
 
@@ -62,11 +62,10 @@ class FdPort:
         self._poll = select.poll()
         self._poll.register(self.fd, select.POLLIN)
 
-    def read(self, deadline: float | None) -> bytes:
-        """What has arrived, waiting until `deadline` (monotonic) for the first byte;
-        None: do not wait."""
-        timeout_ms = 0 if deadline is None else max(0, int((deadline - time.monotonic()) * 1000) + 1)
-        if not self._poll.poll(timeout_ms):
+    def read(self) -> bytes:
+        """What has arrived, without waiting. (pyserial sets VMIN = 0, so a read of nothing
+        returns b"": the poll tells "nothing yet" from a hang-up.)"""
+        if not self._poll.poll(0):
             return b""
         try:
             data = os.read(self.fd, READ_BYTES)
@@ -78,8 +77,9 @@ class FdPort:
         self.channel.read += len(data)
         return data
 
-    def write(self, data: bytes, deadline: float) -> bool:
-        """All of `data`, or False if the device would not take it before `deadline`."""
+    def write(self, data: bytes, wait_s: float) -> bool:
+        """All of `data`, or False if the device would not take it within wait_s."""
+        deadline = time.monotonic() + wait_s
         view = memoryview(data)
         channel = self.channel
         while view:
@@ -101,16 +101,13 @@ class PyserialPort:
         self.ser = ser
         self.channel = channel
 
-    def read(self, deadline: float | None) -> bytes:
+    def read(self) -> bytes:
         waiting = self.ser.in_waiting
-        if waiting or deadline is None:
-            data = self.ser.read(waiting) if waiting else b""
-        else:
-            data = self.ser.read(1) + self.ser.read(self.ser.in_waiting)
+        data = self.ser.read(waiting) if waiting else b""
         self.channel.read += len(data)
         return data
 
-    def write(self, data: bytes, _deadline: float) -> bool:
+    def write(self, data: bytes, _wait_s: float) -> bool:
         self.ser.write(data)
         self.channel.written += len(data)
         return True
