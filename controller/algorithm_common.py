@@ -8,8 +8,12 @@ def clip(value: float, low: float, high: float) -> float:
     return min(high, max(low, value))
 
 
+def finite(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
 def check_finite(name: str, value) -> None:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+    if not finite(value):
         raise ValueError(f"{name} must be a finite number, got {value!r}")
 
 

@@ -72,6 +72,7 @@ import random
 from dataclasses import dataclass
 
 from controller.algorithm_common import check_finite, check_positive, check_rate_limits, clip
+from controller.algorithm_common import finite as _finite
 
 NAME = "amcnfc"
 
@@ -141,6 +142,7 @@ class AMCNFC:
                            rng.uniform(-s.alpha_init_max, s.alpha_init_max)) for _ in range(3))
         self.alpha = [list(row) for row in alpha]
         self._t_prev_s: float | None = None
+        self._e_last = 0.0    # the last error seen (track() shifts the output there)
         self.u = 0.0          # last TSK output (normalised)
         self.rate_mg_min = 0.0
 
@@ -162,9 +164,40 @@ class AMCNFC:
         self._t_prev_s = t_s
         if dt > 0.0:
             self._adapt(e, dt, mu)
+        self._e_last = e
         self.u = self.output(e, mu)
         self.rate_mg_min = clip(s.rate_scale_mg_min * self.u, s.rate_min_mg_min, s.rate_max_mg_min)
         return self.rate_mg_min
+
+    def track(self, rate_mg_min: float) -> None:
+        """The pump delivers rate_mg_min, not the last output (a cap, a restart): shift
+        every b_i by the same amount so that the output at the last error is that rate
+        (the memberships sum to 1). The slopes a_i, what was learnt about the patient's
+        sensitivity, are kept."""
+        s = self.settings
+        target = clip(rate_mg_min, s.rate_min_mg_min, s.rate_max_mg_min) / s.rate_scale_mg_min
+        shift = target - self.output(self._e_last)
+        for row in self.alpha:
+            row[1] += shift
+        self.u = self.output(self._e_last)
+        self.rate_mg_min = clip(s.rate_scale_mg_min * self.u, s.rate_min_mg_min, s.rate_max_mg_min)
+
+    def state(self) -> dict:
+        """What a restarted controller takes over (JSON-able); not the clock: the new
+        process's first sample only sets it."""
+        return {"alpha": [list(row) for row in self.alpha], "e_last": self._e_last, "u": self.u,
+                "rate_mg_min": self.rate_mg_min}
+
+    def restore(self, state: dict) -> None:
+        alpha = state.get("alpha") if isinstance(state, dict) else None
+        values = [state.get(k) for k in ("e_last", "u", "rate_mg_min")] if alpha is not None else []
+        if not (isinstance(alpha, list) and len(alpha) == 3
+                and all(isinstance(r, list) and len(r) == 2 and all(_finite(v) for v in r) for r in alpha)
+                and all(_finite(v) for v in values)):
+            raise ValueError("not an AMCNFC state (alpha: three finite (a_i, b_i) pairs)")
+        self.alpha = [[float(a), float(b)] for a, b in alpha]
+        self._e_last, self.u, self.rate_mg_min = (float(v) for v in values)
+        self._t_prev_s = None
 
     def _adapt(self, e: float, dt: float, mu: tuple[float, float, float]) -> None:
         s = self.settings

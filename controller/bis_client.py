@@ -27,10 +27,13 @@ combined channel the monitor displays) unless `channel` says otherwise:
   on the line leaves a gap in t_s instead of shifting the ones after it
   (counted in `counters.lost_samples`; the number wraps at 65536 and is
   unwrapped). ASCII: the data line's TIME field, in seconds after the first
-  line's. If time goes back or stands still (the monitor restarted its
-  counter or its clock), the client re-anchors one interval (1 s binary, the
-  last line interval ASCII) after the previous sample and counts a resync, so
-  t_s never goes back, even across `reopen()`. After a reopen a monitor that
+  line's. If time goes back (the monitor restarted its counter or its
+  clock), the client re-anchors one interval (1 s binary, the last line
+  interval ASCII) after the previous sample and counts a resync, so t_s
+  never goes back, even across `reopen()`. If it stands still (the same
+  sequence number or TIME again: a monitor resending its last frame), the
+  sample has the previous t_s and counts as `repeats`; the supervisor does
+  not use it. After a reopen a monitor that
   kept running continues its sequence and t_s stays exact.
 - `bis`: None when the monitor sent no value (invalid sentinel, status bit 15)
   and when it sent BIS 0.0 with SQI 0.0, its pattern for "not computed" with
@@ -40,7 +43,8 @@ combined channel the monitor displays) unless `channel` says otherwise:
   lead-off artifact pattern on Ch. 1 or Ch. 2); `artifact`: the channel's
   artifact mask has a bit beyond the sensor patterns (protocol/bis_flags.py).
 - `source_seq`: the payload sequence number (binary), the data line's number
-  since the client was made (ASCII).
+  since the client was made (ASCII); `arrival_t_s`: the clock time the frame
+  was decoded (the supervisor's sample age).
 
 Wire input never raises: the decoder counts bad frames and garbage (`stats`),
 the client counts ACK/NAK, other messages, lost samples and resyncs
@@ -55,6 +59,7 @@ attempt), and re-sends the start request. Never imports emulators/.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -91,7 +96,8 @@ class BisPortLost(Exception):
 class BisClientCounters:
     samples: int = 0
     lost_samples: int = 0      # binary: sequence numbers skipped (frames lost on the line)
-    resyncs: int = 0           # time went back or stood still: re-anchored
+    resyncs: int = 0           # time went back: re-anchored
+    repeats: int = 0           # the same sequence number / TIME again (a frozen monitor)
     acks: int = 0
     naks: int = 0              # the monitor refused one of our requests
     other_messages: int = 0    # decoded, not samples: headers, version, revision info...
@@ -276,6 +282,7 @@ class BisClient:
             for message in self._decoder.feed(data):
                 sample = self._sample_of(message)
                 if sample is not None:
+                    sample = dataclasses.replace(sample, arrival_t_s=self.clock.now())
                     self._queue.append(sample)
         return total > 0
 
@@ -327,6 +334,9 @@ class BisClient:
             t_s = 0.0
         else:
             delta = (seq - self._last_seq) % SEQ_MODULO
+            if delta == 0:   # the same frame again: its time stands still
+                self.counters.repeats += 1
+                return self._last_t_s
             if 0 < delta < SEQ_MODULO // 2:
                 t_s = self._last_t_s + delta
                 self.counters.lost_samples += delta - 1
@@ -342,6 +352,9 @@ class BisClient:
             t_s = 0.0
         else:
             delta = (when - self._last_time).total_seconds()
+            if delta == 0:   # the same line again
+                self.counters.repeats += 1
+                return self._last_t_s
             if delta > 0:
                 t_s = self._last_t_s + delta
                 self._interval_s = delta

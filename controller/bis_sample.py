@@ -17,7 +17,9 @@ class BisSample:
     t_s comes from the frames, never from the wall clock: binary mode counts
     PROCESSED_VARS (one a second; the frame sequence counts seconds), ASCII mode
     reads the line's TIME field (seconds since the first line, or any other
-    origin: only differences are used). It should not go back in time across a
+    origin: only differences are used). A frame the monitor repeats (same
+    sequence number, or the same TIME) has the same t_s: the supervisor sees a
+    stamp that does not advance. It should not go back in time across a
     reopen of the port; the loop copes if it does (a monitor restart).
     """
 
@@ -29,7 +31,8 @@ class BisSample:
     sensor_ok: bool = True        # a sensor is connected and BIS is computed (binary: no NO_BIS flag)
     artifact: bool = False        # the monitor flags an artifact on the channel used
     lead_off: bool = False        # an electrode reports lead off (binary impedance test result)
-    source_seq: int | None = None  # frame / line sequence, for the log
+    source_seq: int | None = None  # the device's sequence (binary payload sequence; ASCII: line count)
+    arrival_t_s: float | None = None  # clock time the client decoded it (None: unknown, "now")
 
     def record(self) -> dict:
         return dataclasses.asdict(self)

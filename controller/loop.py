@@ -55,6 +55,7 @@ import json
 import math
 import os
 import signal
+import sys
 import time
 import traceback
 from dataclasses import dataclass
@@ -64,7 +65,8 @@ import can
 
 from controller.bis_client import BisPortLost
 from controller.bis_sample import BisSample
-from controller.supervisor import Decision, PumpObservation, Supervisor
+from controller.state_file import StateFile
+from controller.supervisor import RATE_TOLERANCE_MG_MIN, Decision, PumpObservation, Supervisor
 from protocol import pump_profile as pp
 from protocol.asena import AsenaAlarm, ErrorCode
 from protocol.clock import ClockLost, WallClock
@@ -74,6 +76,10 @@ from protocol.links import LinkError
 LINK_ERRORS = (OSError, LinkError)
 BIS_ERRORS = (*LINK_ERRORS, BisPortLost)
 REOPEN_ATTEMPT_WAIT_S = 0.0     # one attempt per try: the loop paces the retries itself
+# mg/min between what the pump took and the algorithm's output beyond which the algorithm is
+# told (anti-windup): above the wire's quantization (0.01 ml/h: 0.0017 mg/min at 10 mg/ml) and
+# the pumps' minimum rate (0.1 ml/h: 0.017 mg/min), which are not a cap.
+TRACK_TOLERANCE_MG_MIN = RATE_TOLERANCE_MG_MIN
 # Clock s between keep-alives while they fail (Asena): a lossy line still feeds the pump's
 # 4 s watchdog, without a keep-alive storm.
 KEEPALIVE_RETRY_S = 0.25
@@ -174,6 +180,8 @@ class LoopSettings:
     reopen_wait_s: float = 0.2         # clock s: how long one Asena reopen may wait for the port
     rig_gone_after_s: float = 30.0     # clock s: nothing heard from any device: end
     check_rig_every_s: float = 1.0     # wall: look for the endpoints file this often
+    state_every_s: float = 1.0         # clock s: write the state file at most this often
+    state_max_age_s: float = 600.0     # a state file older than this is not taken over
 
     def __post_init__(self):
         for f in dataclasses.fields(self):
@@ -386,6 +394,14 @@ class _CanPump:
                                       frozenset(emcy_alarms), tuple(codes))
         return observation, records
 
+    def delivery(self) -> tuple[float, bool, frozenset[str]]:
+        """What the pump was doing at connect: (rate mg/min, infusing, alarms)."""
+        info = self.client.info
+        return info.ml_h_to_mg_min(info.rate_actual_ml_h), info.infusing, can_alarm_names(info.alarm_flags)
+
+    def taken_mg_min(self, rate_ml_h: float) -> float:
+        return self.client.info.ml_h_to_mg_min(rate_ml_h)
+
     def needs_reinitialise(self) -> bool:
         return bool(self.client.pump_rebooted)
 
@@ -419,6 +435,19 @@ class _AsenaPump:
         info = self.client.connect()
         self.port_lost = self.needs_reconnect = False
         return info
+
+    def delivery(self) -> tuple[float, bool, frozenset[str]]:
+        """What the pump was doing at connect, before remote control was taken (INF,
+        ALARM): (rate mg/min, infusing, alarms). Raises if it did not answer."""
+        status = getattr(self.client, "status_at_connect", None)
+        if status is None:
+            raise RuntimeError("the pump did not answer INF at connect")
+        alarms = frozenset()
+        if status.alarm_active:
+            reply = getattr(self.client, "alarm_at_connect", None)
+            alarms = frozenset({(asena_alarm_name(reply.code) if reply is not None else None)
+                                or "unknown_alarm"})
+        return self.client.ml_h_to_mg_min(status.rate_ml_h), bool(status.running), alarms
 
     def observation(self, t_s: float) -> tuple[PumpObservation, list]:
         attempted = self.last_t_s if self.last_t_s is not None else t_s
@@ -518,8 +547,13 @@ class ControlLoop:
     def __init__(self, bis_client: BisClient, pump_client, algorithm, supervisor: Supervisor,
                  log: ControlLog, *, settings: LoopSettings | None = None,
                  endpoints_path: str | os.PathLike | None = None, clock=None,
-                 max_cycles: int | None = None, wall_monotonic=time.monotonic):
+                 max_cycles: int | None = None, wall_monotonic=time.monotonic,
+                 state_file: StateFile | None = None, resume_rate_mg_min: float | None = None,
+                 alarm_stream=None):
         self.bis = bis_client
+        self.state_file = state_file
+        self.resume_rate_mg_min = resume_rate_mg_min
+        self.alarm_stream = alarm_stream if alarm_stream is not None else sys.stderr
         self.algorithm = algorithm
         self.supervisor = supervisor
         self.log = log
@@ -538,7 +572,8 @@ class ControlLoop:
         self.t_s: float | None = None              # clock time of the last decision
         self.counters = {"samples": 0, "fed": 0, "commands": 0, "command_failures": 0,
                          "keep_alives": 0, "heartbeats": 0, "timer_cycles": 0, "bis_port_lost": 0,
-                         "reconnects": 0, "reinitialisations": 0}
+                         "reconnects": 0, "reinitialisations": 0, "tracked": 0, "alarms": 0,
+                         "state_saves": 0}
         self._stop_reason: str | None = None
         self._last_rate: float | None = None       # last rate commanded
         self._samples: list[BisSample] = []        # read, waiting for the cycle (CAN: its SYNC)
@@ -576,6 +611,7 @@ class ControlLoop:
             self.log.write("bis_connected", clock.now())
             info = self.pump.connect()
             self.log.write("pump_connected", clock.now(), info=info)
+            self._start(clock.now())
             self.log.flush()                 # the session waits for pump_connected
             now = clock.now()
             self._last_heard_s = now
@@ -594,6 +630,47 @@ class ControlLoop:
         finally:
             self._finish()
         return self._stop_reason
+
+    def _start(self, now: float) -> None:
+        """Take over the saved state, if any, and start from what the pump is doing (bumpless)."""
+        if self.state_file is not None:
+            loaded, message = self.state_file.load(self.algorithm.name, self.algorithm.target_bis, self.clock)
+            if loaded is not None:
+                try:
+                    self.algorithm.restore(loaded.algorithm_state)
+                    self.supervisor.restore(loaded.supervisor_state, now, loaded.elapsed_s)
+                except (ValueError, TypeError, KeyError) as error:
+                    self.algorithm.reset()
+                    self.supervisor.reset()
+                    loaded, message = None, f"state file {self.state_file.path} does not fit ({error}): ignored"
+            self.log.write("state", now, path=str(self.state_file.path), taken=loaded is not None,
+                           message=message, saved_delivered_mg_min=self.supervisor.delivered_mg_min
+                           if loaded is not None else None)
+            print(f"hil controller: {message}", file=self.alarm_stream, flush=True)
+        try:
+            rate, infusing, alarms = self.pump.delivery()
+        except ClockLost:
+            raise
+        except Exception as error:   # unknown: taken as stopped, and said
+            self.log.write("error", now, device="pump", error=f"reading what the pump delivers: {error!r}")
+            rate, infusing, alarms = 0.0, False, frozenset()
+        stopped_by_alarm = not infusing and bool(alarms - set(self.supervisor.settings.advisory_alarms))
+        notes = self.supervisor.start(now, rate, infusing, stopped_by_alarm, self.resume_rate_mg_min)
+        self.log.write("start", now, pump_rate_mg_min=rate, pump_infusing=infusing, pump_alarms=alarms,
+                       resume_rate_mg_min=self.resume_rate_mg_min, start_rate_mg_min=self.supervisor.rate_mg_min,
+                       notes=notes)
+
+    def _save_state(self, t_s: float) -> None:
+        """The state file, when due: right after a cycle's command, before this end says it
+        is idle (so a kill finds the state of the last cycle, whatever the timing)."""
+        if self.state_file is None or not self.state_file.due(t_s):
+            return
+        error_before = self.state_file.error
+        if self.state_file.save(t_s, self.clock.mode, self.algorithm, self.supervisor):
+            self.counters["state_saves"] += 1
+        elif self.state_file.error != error_before:     # said once, tried again each second
+            self.log.write("error", t_s, device="state", error=self.state_file.error)
+            print(f"hil controller: {self.state_file.error}", file=self.alarm_stream, flush=True)
 
     def _finish(self) -> None:
         self.log.write("controller_end", self.t_s, reason=self._stop_reason, cycles=self.cycles,
@@ -641,10 +718,12 @@ class ControlLoop:
         if triggered:
             self._cycle(now)
             self._next_cycle_s = now + self.settings.period_s + self.settings.sample_overdue_s
+            self._save_state(now)
         elif now >= self._next_cycle_s:
             self.counters["timer_cycles"] += 1
             self._cycle(now, on_timer=True)
             self._next_cycle_s = now + self.settings.period_s
+            self._save_state(now)
         else:
             self._driver_timers(now)
 
@@ -705,6 +784,7 @@ class ControlLoop:
             self.log.write("command", t_s, rate_mg_min=rate_mg_min, rate_ml_h=rate_ml_h, **extra)
             self.counters["commands"] += 1
             self._last_rate = rate_mg_min
+            self._delivered(t_s, self.pump.taken_mg_min(rate_ml_h))
         except (can.CanError, RuntimeError, ValueError, *LINK_ERRORS) as error:
             self.counters["command_failures"] += 1
             self.log.write("command", t_s, rate_mg_min=rate_mg_min, ok=False, error=repr(error), **extra)
@@ -719,21 +799,37 @@ class ControlLoop:
         if record.get("ok"):
             self.counters["commands"] += 1
             self._last_rate = rate_mg_min
+            self._delivered(t_s, record["result"].rate_mg_min)
         else:
             self.counters["command_failures"] += 1
             if record.get("port_lost") and not was_lost:   # once per loss, not per cycle
                 self.log.write("port_lost", t_s, device="pump", error=record.get("error"))
 
+    def _delivered(self, t_s: float, taken_mg_min: float | None) -> None:
+        """What the pump took (after every cap and its quantization): the supervisor's
+        look-back, and the algorithm's anti-windup while it is in control."""
+        if taken_mg_min is None:
+            return
+        self.supervisor.delivered(t_s, taken_mg_min)
+        alg = self.algorithm
+        if self.supervisor.algorithm_in_control and abs(taken_mg_min - alg.rate_mg_min) > TRACK_TOLERANCE_MG_MIN:
+            before = alg.rate_mg_min
+            alg.track(taken_mg_min)
+            self.counters["tracked"] += 1
+            self.log.write("track", t_s, reason="delivered", algorithm_rate_mg_min=before,
+                           delivered_mg_min=taken_mg_min)
+
     # -- shared steps ------------------------------------------------------------------------
     def _feed(self, samples: list[BisSample], t_s: float) -> float | None:
         """Check every sample at clock time t_s, feed the valid ones; the newest output or None.
-        The algorithm gets the device's own sample times (made monotonic by SampleClock)."""
+        The algorithm gets the device's own sample times (made monotonic by SampleClock); a
+        check that says start_from (after a start or a resume) starts it from that rate."""
         proposed = None
-        for sample in samples:
+        checks = self.supervisor.check_samples(samples, t_s) if samples else ()
+        for sample, check in zip(samples, checks):
             sample_t_s, went_back = self.sample_clock.map(sample.t_s)
             if went_back:
                 self.log.write("bis_clock_reset", t_s, sample_t_s=sample.t_s, continued_at_s=sample_t_s)
-            check = self.supervisor.check_sample(sample, t_s)
             self.counters["samples"] += 1
             self.log.write("sample", t_s, sample_t_s=sample_t_s, sample=sample, fed=check.fed,
                            reasons=check.reasons)
@@ -742,6 +838,12 @@ class ControlLoop:
             self.counters["fed"] += 1
             try:
                 proposed = self.algorithm.update(sample.bis, sample_t_s)
+                if check.start_from_mg_min is not None:
+                    self.algorithm.track(check.start_from_mg_min)
+                    self.log.write("track", t_s, reason="bumpless", algorithm_rate_mg_min=proposed,
+                                   delivered_mg_min=check.start_from_mg_min)
+                    proposed = self.algorithm.rate_mg_min
+                    self.counters["tracked"] += 1
             except Exception as error:   # a broken algorithm must not stop the supervisor
                 proposed = math.nan
                 self.log.write("error", t_s, device="algorithm", error=repr(error))
@@ -757,6 +859,11 @@ class ControlLoop:
         self.log.write("decision", t_s, **fields, **extra)
         for change in decision.changes:
             self.log.write("event", t_s, event=change, decision=decision.kind, rate_mg_min=decision.rate_mg_min)
+        for alarm in decision.operator_alarms:
+            self.counters["alarms"] += 1
+            self.log.write("alarm", alarm.t_s, **alarm.record())
+            print(f"hil controller: alarm {alarm.priority} {alarm.name} {alarm.state} at t = {alarm.t_s:.1f} s: "
+                  f"{alarm.text}", file=self.alarm_stream, flush=True)
 
     def _follow_up(self, t_s: float, decision: Decision) -> None:
         if decision.acknowledge:

@@ -33,7 +33,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from controller.algorithm_common import check_finite, check_positive, check_rate_limits, clip
+from controller.algorithm_common import check_finite, check_positive, check_rate_limits, clip, finite
 
 PID_NAME = "pid"
 EVENT_PID_NAME = "event-pid"
@@ -90,6 +90,7 @@ class PID:
         self.derivative = 0.0      # filtered Td de/dt, in BIS
         self._bis_prev: float | None = None
         self._t_prev_s: float | None = None
+        self._e_last = 0.0         # the last error (track() works from it)
         self.rate_mg_min = 0.0
 
     def update(self, bis: float, t_s: float) -> float:
@@ -112,8 +113,32 @@ class PID:
             self.integral = integral
         else:
             raw = s.kp_mg_min_per_bis * (e + self.integral + self.derivative)
+        self._e_last = e
         self.rate_mg_min = clip(raw, s.rate_min_mg_min, s.rate_max_mg_min)
         return self.rate_mg_min
+
+    def track(self, rate_mg_min: float) -> None:
+        """The pump delivers rate_mg_min, not the last output (a cap, a restart): the
+        integral is set so that the last output is that rate (back-calculation), so the
+        next update moves on from what was delivered."""
+        s = self.settings
+        rate = clip(rate_mg_min, s.rate_min_mg_min, s.rate_max_mg_min)
+        self.integral = rate / s.kp_mg_min_per_bis - self._e_last - self.derivative
+        self.rate_mg_min = rate
+
+    def state(self) -> dict:
+        """What a restarted controller takes over (JSON-able); not the clock."""
+        return {"integral": self.integral, "derivative": self.derivative, "bis_prev": self._bis_prev,
+                "e_last": self._e_last, "rate_mg_min": self.rate_mg_min}
+
+    def restore(self, state: dict) -> None:
+        keys = ("integral", "derivative", "e_last", "rate_mg_min")
+        if not (isinstance(state, dict) and all(finite(state.get(k)) for k in keys)
+                and (state.get("bis_prev") is None or finite(state.get("bis_prev")))):
+            raise ValueError("not a PID state (integral, derivative, e_last, rate_mg_min)")
+        self.integral, self.derivative, self._e_last, self.rate_mg_min = (float(state[k]) for k in keys)
+        self._bis_prev = state.get("bis_prev")
+        self._t_prev_s = None
 
 
 class EventPID:
@@ -144,3 +169,19 @@ class EventPID:
             self.sent_mg_min = proposed
             self.events += 1
         return self.sent_mg_min
+
+    def track(self, rate_mg_min: float) -> None:
+        self.pid.track(rate_mg_min)
+        self.sent_mg_min = self.pid.rate_mg_min
+
+    def state(self) -> dict:
+        return {"pid": self.pid.state(), "sent_mg_min": self.sent_mg_min, "events": self.events}
+
+    def restore(self, state: dict) -> None:
+        if not isinstance(state, dict):
+            raise ValueError("not an event-PID state")
+        sent, events = state.get("sent_mg_min"), state.get("events")
+        if not ((sent is None or finite(sent)) and isinstance(events, int) and not isinstance(events, bool)):
+            raise ValueError("not an event-PID state (sent_mg_min, events)")
+        self.pid.restore(state.get("pid"))
+        self.sent_mg_min, self.events = (None if sent is None else float(sent)), events

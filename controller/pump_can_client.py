@@ -119,6 +119,12 @@ class PumpInfo(PumpRateUnits):
     rate_max_ml_h: float
     producer_heartbeat_ms: int
     alarm_flags: int
+    status_word: int = 0            # at connect: what the pump was doing (a restarted
+    rate_actual_ml_h: float = 0.0   # controller starts from it: bumpless)
+
+    @property
+    def infusing(self) -> bool:
+        return bool(self.status_word & pp.Status.INFUSING)
 
 
 @dataclass(frozen=True)
@@ -449,7 +455,9 @@ class CanopenPumpClient:
                 rate_min_ml_h=pp.wire_to_rate_ml_h(sdo[pp.RATE_MIN.index].raw),
                 rate_max_ml_h=pp.wire_to_rate_ml_h(sdo[pp.RATE_MAX.index].raw),
                 producer_heartbeat_ms=sdo[pp.PRODUCER_HEARTBEAT_MS.index].raw,
-                alarm_flags=sdo[pp.ALARM_FLAGS.index].raw)
+                alarm_flags=sdo[pp.ALARM_FLAGS.index].raw,
+                status_word=sdo[pp.STATUS_WORD.index].raw,
+                rate_actual_ml_h=pp.wire_to_rate_ml_h(sdo[pp.ACTUAL_RATE.index].raw))
             if info.concentration_mg_ml <= 0:
                 raise PumpNotResponding(f"pump node {self.node_id} reports concentration 0")
             sdo[pp.CONSUMER_HEARTBEAT_1.index][1].raw = (self.own_node_id << 16) | self.consumer_timeout_ms

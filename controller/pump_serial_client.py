@@ -224,11 +224,21 @@ class AsenaPumpClient:
 
     # -- start-up -------------------------------------------------------------------------------
     def connect(self) -> PumpInfo:
-        """Open the port, learn the serial number and key, take remote control, read
-        the protocol version, watchdog, rate limit, syringe and concentration."""
+        """Open the port, learn the serial number and key, what the pump is doing
+        (`status_at_connect`, `alarm_at_connect`: INF and ALARM, None if unanswered), take
+        remote control, read the protocol version, watchdog, rate limit, syringe and
+        concentration."""
         self.open()
         serial_no = self._expect(a.InstSerialNoQuery(), a.SerialNoReply).serial
         key = a.remote_key(serial_no)
+        # What the pump is doing before remote control is taken (taking it acknowledges a
+        # host-loss alarm): a restarted controller starts from it
+        status = self._transact(a.StatusQuery())
+        self.status_at_connect = status if isinstance(status, a.StatusReply) else None
+        self.alarm_at_connect = None
+        if self.status_at_connect is not None and self.status_at_connect.alarm_active:
+            alarm = self._transact(a.AlarmQuery())
+            self.alarm_at_connect = alarm if isinstance(alarm, a.AlarmReply) else None
         self._expect(a.RemoteCtrl(True, key), a.RemoteCtrlReply)
         version = self._expect(a.CommsProtocolQuery(), a.CommsProtocolReply).version
         response_max = self._expect(a.CommsResponseMaxQuery(), a.CommsResponseMaxReply).response_max_ms

@@ -37,7 +37,9 @@ measurement noise) and the stimulation d = `disturbance_bis`:
   BIS ~ 50 - SR / 2 (Rampil, Anesthesiology 1998;89:980), i.e. SR = 100 - 2 b.
 - EMG low, 70-110 Hz power in dB (`emg_low_db`): 28 + 20 (b - 40) / 60 for
   b in [40, 100] (28 dB anaesthetised, 48 dB awake), + 0.3 dB per BIS point of
-  stimulation. Realistic adds a wander of sd 1.5 dB. Range ~25-55 dB, as
+  stimulation, with a seeded wander of sd 1.5 dB in both processings (a live
+  EMG never stands still; a reading whose BIS, SQI and EMG all stand still is
+  what the controller takes for a frozen monitor). Range ~25-55 dB, as
   monitors show.
 - SEF95 (`sef95_hz`): 2 + 0.3 b below b = 20, then 8 + 0.225 (b - 20)
   (26 Hz awake, ~15 Hz at BIS 50, ~11 Hz at BIS 36; real sample: BIS 36.2,
@@ -321,7 +323,11 @@ class BisMonitorModel:
             wander_power = self._wander_power.step()
             wander_imp = (self._wander_imp[0].step(), self._wander_imp[1].step())
         else:
-            wander_sqi = wander_emg = wander_sef = wander_power = 0.0
+            # EMG wanders in both processings: a live EMG never stands still to the last
+            # digit (the controller takes BIS, SQI and EMG all unchanged for 30 s as a
+            # frozen monitor), and the controller does not use it otherwise
+            wander_emg = self._wander_emg.step()
+            wander_sqi = wander_sef = wander_power = 0.0
             wander_imp = (0.0, 0.0)
 
         eeg = state in (SensorState.OK, SensorState.ARTIFACT)
@@ -352,6 +358,7 @@ class BisMonitorModel:
                     emg = _clip(emg + wander_emg, 0.0, 100.0)
             else:       # what the engine computed this second, as it is
                 bis, sr, sef, power, emg = second
+                emg = _clip(emg + wander_emg, 0.0, 100.0)
             if blanked:
                 bis = None
         elif self._realistic:

@@ -59,6 +59,24 @@ refused requests and bad input are reported with `link.event`.
 
 Fault injection: `lose_next_samples(n)`: the next n due samples are lost on
 the line (not written; in binary their sequence numbers are used up).
+`freeze_output(counts)` / `thaw_output(counts)` (the `bis_stale` fault,
+emulators/faults.py): the monitor's output buffer freezes on the last sample
+frame it wrote (a PROCESSED_VARS frame, an ASCII data line). While frozen,
+each sample that falls due (the same pace: binary every second, ASCII every
+`ascii_period_s`) goes out as those exact bytes: the same payload, the same
+frame and payload sequence numbers, the same TIME, so the wire shows a
+frozen monitor; with no sample written before, nothing goes out. The
+monitor's input side still works (output on/off, settings are obeyed) but
+nothing else reaches the wire: ACK/NAK, REVISION_INFO, VERSION and headers
+are held back (the transmitter only repeats its buffer). Behind the buffer
+the monitor goes on as ever, and so do its counts: after the thaw the first
+fresh frame carries the payload sequence number of its second (the
+monitor's own second count, which never stopped) and the frame sequence
+number as if every frame composed meanwhile had been sent; ASCII TIME is the
+monitor's clock. A host thus sees one jump, as after lost frames, and its
+sample times stay exact. Freezes nest (one `counts` dict each, where the
+face counts `samples_repeated`, `samples_withheld` (due, nothing to repeat)
+and `replies_withheld`): the output thaws when the last one ends.
 """
 from __future__ import annotations
 
@@ -107,6 +125,7 @@ class FaceCounters:
     samples_sent: int = 0          # written to a reader
     samples_unread: int = 0        # due with output on, not delivered: no reader, or its buffer full
     samples_lost: int = 0          # fault injection (lose_next_samples)
+    samples_repeated: int = 0      # fault injection (freeze_output): the frozen frame again
     requests: int = 0              # valid host requests (binary frames, ASCII command bytes)
     refused: int = 0               # binary requests answered with NAK
     ignored_bytes: int = 0         # ASCII bytes that are no command
@@ -145,6 +164,9 @@ class BisMonitorFace:
         self._revision_seq = 0
         self._last_slot: int | None = None
         self._lose = 0
+        self._last_sample: bytes | None = None     # the last sample frame written (fresh)
+        self._frozen: bytes | None = None          # what the frozen output buffer repeats
+        self._freezes: list[dict] = []             # one counts dict per active freeze
         self._attached: bool | None = None
         self._reported: dict[str, int] = {}
         self._closed = False
@@ -185,11 +207,27 @@ class BisMonitorFace:
             self._lose -= 1
             self.counters_.samples_lost += 1
             return False
-        if self.mode == "binary":
+        if self._freezes:
+            # bis_stale: the output buffer is frozen, the wire gets the old frame again. Behind it
+            # the monitor composes its message as ever, so after the thaw its numbers go on as if
+            # it had counted all along, not from where they froze: a real BIS Vista whose output
+            # buffer froze keeps processing and numbering its own messages (the payload sequence
+            # is its second count, slot; the frame count goes on here), so its first fresh
+            # message carries the count it has reached: a jump, as after lost frames.
+            if self.mode == "binary":
+                self._next_frame_seq()
+            data = self._frozen
+            self._count_freezes("samples_repeated" if data is not None else "samples_withheld")
+            if data is None:
+                return False
+            self.counters_.samples_repeated += 1
+        elif self.mode == "binary":
             data = self._processed_vars_frame(reading, msg_seq=slot % SEQ_MODULO)
+            self._last_sample = data
         else:
             data = ba.encode(self._data_line(t_s, reading))
-        sent = self._write(data)
+            self._last_sample = data
+        sent = self._write(data, sample=True)
         if sent:
             self.counters_.samples_sent += 1
         else:
@@ -209,6 +247,36 @@ class BisMonitorFace:
             raise ValueError(f"lose_next_samples n must be an integer >= 0, got {n!r}")
         self._lose += n
 
+    def freeze_output(self, counts: dict | None = None) -> bool:
+        """Fault injection (bis_stale): the output buffer freezes on the last sample frame
+        written (see the module docstring); `counts` is where this freeze is counted (also its
+        handle for thaw_output). True if there is a frame to repeat."""
+        counts = {} if counts is None else counts
+        for key in ("samples_repeated", "samples_withheld", "replies_withheld"):
+            counts.setdefault(key, 0)
+        if not self._freezes:
+            self._frozen = self._last_sample
+        self._freezes.append(counts)
+        return self._frozen is not None
+
+    def thaw_output(self, counts: dict | None = None) -> None:
+        """End the freeze counted in `counts` (None: every freeze); fresh frames again once
+        none is left."""
+        if counts is None:
+            self._freezes.clear()
+        else:
+            self._freezes = [c for c in self._freezes if c is not counts]
+        if not self._freezes:
+            self._frozen = None
+
+    @property
+    def frozen(self) -> bool:
+        return bool(self._freezes)
+
+    def _count_freezes(self, what: str) -> None:
+        for counts in self._freezes:
+            counts[what] = counts.get(what, 0) + 1
+
     @property
     def settings(self) -> dict:
         """Host-selected record switches (errors, events, impedance, extra_vars)."""
@@ -217,7 +285,8 @@ class BisMonitorFace:
     def counters(self) -> dict:
         c = self.counters_
         out = {"samples_sent": c.samples_sent, "samples_unread": c.samples_unread,
-               "samples_lost": c.samples_lost, "requests": c.requests, "refused": c.refused,
+               "samples_lost": c.samples_lost, "samples_repeated": c.samples_repeated,
+               "requests": c.requests, "refused": c.refused,
                "ignored_bytes": c.ignored_bytes, "host_acks": c.host_acks,
                "output_on": self.output_on}
         if self.decoder is not None:
@@ -330,7 +399,10 @@ class BisMonitorFace:
             self.output_on = on
             self.link.event("output_started" if on else "output_stopped", mode=self.mode, **fields)
 
-    def _write(self, data: bytes) -> bool:
+    def _write(self, data: bytes, sample: bool = False) -> bool:
+        if self._freezes and not sample:
+            self._count_freezes("replies_withheld")     # the frozen buffer: only it goes out
+            return False
         try:
             return self.port.write(data) > 0
         except ValueError:       # the port is closed

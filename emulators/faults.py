@@ -20,6 +20,7 @@ simulation time, and triggered at run time.
 |---|---|---|
 | bis_unplugged | the BIS port | silent: nothing passes either way / the cable is back |
 | bis_monitor_killed | the BIS monitor | its port closes and its path goes (the daemon died: the host's reads fail) / a new port at the same path, the monitor's output off until the host asks again (it was restarted) |
+| bis_stale | the BIS monitor's face | its output buffer freezes (`freeze_output`): each sample due, at the usual pace (binary 1 s, ASCII ascii_period_s), goes out as the exact bytes of the last sample frame sent before the start (payload, frame and payload sequence numbers, ASCII TIME), replies to the host are held back / `thaw_output`: fresh frames, their sequence numbers and TIME as if the monitor had counted all along (emulators/bis_monitor.py) |
 | sensor_off, lead_off | the BIS monitor model | `set_sensor_off`, `set_lead_off` (channel 1) on / off |
 | artifact | the BIS monitor model | `set_artifact(sqi_pct)` / `set_artifact(False)` |
 | noise_burst | the measured BIS | + N(0, std_bis) each second (seeded), clipped to [0, 100] |
@@ -136,6 +137,7 @@ def _rate():
 FAULT_KINDS: dict[str, dict[str, Param]] = {
     "bis_unplugged": {"duration_s": _duration()},
     "bis_monitor_killed": {"duration_s": _duration()},
+    "bis_stale": {"duration_s": _duration()},
     "sensor_off": {"duration_s": _duration()},
     "lead_off": {"duration_s": _duration()},
     "artifact": {"duration_s": _duration(), "sqi_pct": Param("float", 0.0, 100.0)},
@@ -155,10 +157,16 @@ FAULT_KINDS: dict[str, dict[str, Param]] = {
     "syringe_empty": {},
     "syringe_volume": {"volume_ml": Param("float", 0.0, float(max(RATE_MAX_BY_SYRINGE_ML)))},
     "controller_kill": {"restart_after_s": Param("float", 0.0, MAX_FAULT_DURATION_S, low_open=True,
-                                                 required=False, note="omitted: not restarted")},
+                                                 required=False, note="omitted: not restarted"),
+                        "state_file": Param("choice", choices=("kept", "deleted", "truncated"),
+                                            required=False,
+                                            note="the controller's state file before the restart: kept "
+                                                 "(default), deleted, or cut to half its bytes")},
 }
 CAN_ONLY_KINDS = ("can_frame_loss", "can_delay")     # need the CAN pump face
-BIS_KINDS = ("bis_unplugged", "bis_monitor_killed", "sensor_off", "lead_off", "artifact", "noise_burst")
+BIS_KINDS = ("bis_unplugged", "bis_monitor_killed", "bis_stale", "sensor_off", "lead_off", "artifact",
+             "noise_burst")
+BIS_LINE_KINDS = ("bis_unplugged", "bis_monitor_killed", "bis_stale")   # need the BIS monitor's line
 PUMP_KINDS = ("pump_power_loss", "occlusion", "syringe_empty", "syringe_volume")
 
 
@@ -166,7 +174,7 @@ def fault_link(kind: str, params: dict) -> str | None:
     """The wire a fault needs (bis, pump = the Asena line, can), None for device faults."""
     if kind in CAN_ONLY_KINDS:
         return "can"
-    if kind in ("bis_unplugged", "bis_monitor_killed"):
+    if kind in BIS_LINE_KINDS:
         return "bis"
     return params.get("port") or params.get("link")
 
@@ -222,7 +230,7 @@ def validate_fault(kind, params=None, *, links=None, syringe_ml: float | None = 
     values = dict(out)
     link = fault_link(kind, values)
     if links is not None and link is not None and link not in links:
-        field_name = "kind" if kind in CAN_ONLY_KINDS or kind == "bis_unplugged" else (
+        field_name = "kind" if kind in CAN_ONLY_KINDS or kind in BIS_LINE_KINDS else (
             "params.port" if "port" in values else "params.link")
         raise FaultError(f"{field_name}: the rig has no {link!r} link (it has: "
                          f"{', '.join(links) or 'none'})")
@@ -715,6 +723,9 @@ class FaultTimeline:
             raise FaultError(f"kind: {kind} needs the BIS monitor, which this rig does not run")
         if kind == "bis_monitor_killed" and self._monitor is None:
             raise FaultError(f"kind: {kind} needs a rig that can restart its BIS monitor")
+        if kind == "bis_stale" and self.faces.get("bis") is None:
+            raise FaultError(f"kind: {kind} needs the BIS monitor's face, which this rig does not run "
+                             f"(or not now: its monitor is down)")
         if kind in PUMP_KINDS and (self.pump is None or not self.faces.keys() & {"pump", "can"}):
             raise FaultError(f"kind: {kind} needs a pump face, which this rig does not run")
 
@@ -780,6 +791,17 @@ class FaultTimeline:
 
     def _end_bis_monitor_killed(self, fault):
         self._monitor[1]()
+
+    def _start_bis_stale(self, fault):
+        # the face counts what the frozen buffer did into this dict (fault_end's counts)
+        face = self.faces["bis"]
+        fault.state["face"] = face
+        fault.state["counts"] = {}
+        face.freeze_output(fault.state["counts"])
+
+    def _end_bis_stale(self, fault):
+        # the face frozen at the start (a monitor restarted meanwhile came back unfrozen)
+        fault.state["face"].thaw_output(fault.state["counts"])
 
     def _start_sensor_off(self, fault):
         self.bis_model.set_sensor_off(True)

@@ -5,6 +5,11 @@ A thread services the face whenever its port may have input (as the rig's
 selector loop does); simulation time advances only when a test calls
 `tick()`: model.update on the scripted patient sample, then face.publish, as
 in step 1-2 of the rig's tick. One lock keeps the face single-threaded.
+
+With `faults` (a fault timeline, as RigConfig.events: (t_s, kind, params)),
+the face sits behind the fault layer as in the rig (emulators/faults.py:
+the port wrapped, the face bound) and each tick starts with timeline.tick;
+what the timeline logs is in `fault_log` as (kind, fields).
 """
 from __future__ import annotations
 
@@ -14,6 +19,7 @@ import time
 
 from emulators.bis_model import BisMonitorModel
 from emulators.bis_monitor import BisMonitorFace
+from emulators.faults import FaultTimeline
 from emulators.pty_port import PtyPort
 from emulators.simulated_patient import PatientSample
 
@@ -47,15 +53,24 @@ class RecordingLink:
 
 class MiniRig:
     def __init__(self, path, mode: str = "binary", ascii_period_s: int = 5, t0_s: float = 0.0,
-                 bis=script_bis, processing: str = "ideal"):
+                 bis=script_bis, processing: str = "ideal", faults=None):
         self.path = path
         self.bis = bis
         self.t_s = t0_s
         self.port = PtyPort(path)
         self.model = BisMonitorModel(processing=processing, seed=0)
         self.link = RecordingLink()
-        self.face = BisMonitorFace(self.port, self.model, mode=mode, ascii_period_s=ascii_period_s,
+        self.fault_log: list[tuple[str, dict]] = []
+        self.timeline = None
+        port = self.port
+        if faults is not None:
+            self.timeline = FaultTimeline(faults, seed=0, bis_model=self.model,
+                                          log=lambda kind, source, **f: self.fault_log.append((kind, f)))
+            port = self.timeline.wrap_port("bis", self.port)
+        self.face = BisMonitorFace(port, self.model, mode=mode, ascii_period_s=ascii_period_s,
                                    link=self.link)
+        if self.timeline is not None:
+            self.timeline.bind_faces(bis=self.face)
         self.readings = []
         self.sent: list[bool] = []
         self.lock = threading.Lock()
@@ -80,6 +95,8 @@ class MiniRig:
         out = []
         with self.lock:
             for _ in range(n):
+                if self.timeline is not None:
+                    self.timeline.tick(self.t_s)
                 reading = self.model.update(patient_sample(self.t_s, self.bis(self.t_s)))
                 self.readings.append(reading)
                 sent = self.face.publish(self.t_s, reading)

@@ -27,6 +27,7 @@ from controller.bis_client import BisPortLost
 from controller.bis_sample import BisSample
 from controller.loop import ControlLog, ControlLoop, LoopSettings, SampleClock
 from controller.pump_serial_client import CycleResult, PumpPortLost, PumpTimeout
+from controller.pump_units import PumpRateUnits
 from controller.supervisor import Supervisor, SupervisorSettings
 from protocol import asena as a
 from protocol import pump_profile as pp
@@ -132,6 +133,7 @@ class EchoAlgorithm:
     def __init__(self, rule=lambda bis: bis - 40.0):
         self.rule = rule
         self.calls: list[tuple[float, float]] = []
+        self.tracked: list[float] = []
         self.rate_mg_min = 0.0
 
     def update(self, bis, t_s):
@@ -141,6 +143,27 @@ class EchoAlgorithm:
 
     def reset(self):
         self.calls.clear()
+
+    def track(self, rate_mg_min):
+        self.tracked.append(rate_mg_min)
+        self.rate_mg_min = rate_mg_min
+
+    def state(self):
+        return {"rate_mg_min": self.rate_mg_min}
+
+    def restore(self, state):
+        self.rate_mg_min = float(state["rate_mg_min"])
+
+
+@dataclass(frozen=True)
+class FakePumpInfo(PumpRateUnits):
+    """What a driver read at connect: 10 mg/ml, and what the pump was doing."""
+    concentration_mg_ml: float = 10.0
+    rate_min_ml_h: float = 0.1
+    rate_max_ml_h: float = 1200.0
+    rate_actual_ml_h: float = 0.0
+    infusing: bool = False
+    alarm_flags: int = 0
 
 
 def sample(t_s, bis=60.0, **kw):
@@ -281,6 +304,8 @@ class FakeCanPump:
 
     def connect(self):
         return {"concentration_mg_ml": 10.0}
+
+    info = FakePumpInfo()
 
     # the PDO trigger
     def take_sync(self) -> bool:
@@ -450,6 +475,18 @@ class FakeAsena:
     def alarm(self):
         return a.AlarmReply(self.alarm_code)
 
+    start_rate_mg_min = 0.0          # what the pump delivers when the controller starts
+    alarm_at_connect = None
+
+    @property
+    def status_at_connect(self):
+        return a.StatusReply("8002-51740", self.alarm_code != a.AsenaAlarm.NONE,
+                             a.InfState.RUNNING if self.start_rate_mg_min > 0 else a.InfState.HOLD,
+                             self.start_rate_mg_min * 6.0, 0.0, 0.0, None, 1)
+
+    def ml_h_to_mg_min(self, rate_ml_h):
+        return rate_ml_h / 6.0
+
     def acknowledge_alarms(self):
         return a.AlarmReply(self.alarm_code)
 
@@ -601,7 +638,7 @@ def test_can_a_tick_without_a_sample_still_commands_once():
                                          ({"bis": None}, "bis_invalid"),
                                          ({"lead_off": True}, "lead_off")])
 def test_can_bad_samples_are_not_fed_then_hold_then_fallback(bad, reason):
-    s = SupervisorSettings(hold_s=5, fallback_after_s=10, fallback_rate_mg_min=7.0)
+    s = SupervisorSettings(hold_s=5, fallback_after_s=10, fallback_max_mg_min=7.0)
     samples = {k: [sample(float(k), bis=65.0)] for k in range(5)}
     samples.update({k: [sample(float(k), **{"bis": 65.0, **bad})] for k in range(5, 30)})
     sim = run_can(World(ticks=30, samples=samples), supervisor_settings=s)
@@ -620,32 +657,43 @@ def test_can_bad_samples_are_not_fed_then_hold_then_fallback(bad, reason):
 
 
 def test_can_frames_stopped_hold_then_fallback_stop_then_recovery():
-    s = SupervisorSettings(hold_s=3, fallback_after_s=8, fallback="stop")
+    # BIS back at 20 after a fallback: control resumes after resume_after_s (3 s) of valid
+    # samples, the algorithm started from the delivered rate (0: bumpless), then its own
+    s = SupervisorSettings(hold_s=3, fallback_after_s=8, fallback="stop", resume_after_s=3)
     samples = {k: [sample(float(k), bis=62.0)] for k in range(6)}
     samples.update({k: [sample(float(k), bis=55.0)] for k in range(20, 25)})
     sim = run_can(World(ticks=25, samples=samples), supervisor_settings=s)
     rates = dict(sim.pump.commands)
     assert [t for t, _ in sim.pump.commands] == list(range(25))     # SYNC goes on: no timer cycle
-    assert [rates[k] for k in (5, 7, 8, 12, 13, 19, 20)] == [22.0, 22.0, 22.0, 22.0, 0.0, 0.0, 15.0]
+    assert [rates[k] for k in (5, 7, 8, 12, 13, 19, 20, 22, 23, 24)] == [
+        22.0, 22.0, 22.0, 22.0, 0.0, 0.0, 0.0, 0.0, 0.0, 15.0]
     assert events(sim.records) == [(8.0, "hold_started"), (13.0, "fallback_started"),
-                                   (20.0, "bis_recovered")]
+                                   (20.0, "bis_returned"), (23.0, "bis_recovered")]
+    assert sim.alg.tracked == [0.0]                                  # the bumpless resume
+    assert [r["decision"] for r in decisions(sim.records).values()][20:23] == ["resuming"] * 3
 
 
 def test_can_pump_alarm_stops_increases_and_occlusion_stops_the_rate():
-    # BIS rises (the algorithm asks for more each tick); near-empty at 5, occlusion at 10
+    # BIS rises (the algorithm asks for more each tick); near-empty at 5 (advisory: no rate
+    # changes), comms_lost at 8 (increases stop), occlusion at 11 (0)
     samples = {k: [sample(float(k), bis=50.0 + k)] for k in range(15)}
+    near, lost = int(pp.Alarm.NEAR_EMPTY), int(pp.Alarm.COMMS_LOST)
     world = World(ticks=15, samples=samples,
-                  alarm_flags={5: int(pp.Alarm.NEAR_EMPTY), 10: int(pp.Alarm.NEAR_EMPTY | pp.Alarm.OCCLUSION)})
+                  alarm_flags={5: near, 8: near | lost, 11: near | lost | int(pp.Alarm.OCCLUSION)})
     sim = run_can(world)
     rates = dict(sim.pump.commands)
-    assert [rates[k] for k in range(5)] == [10.0, 11.0, 12.0, 13.0, 14.0]
-    assert all(rates[k] == 14.0 for k in range(5, 10))     # capped at the last accepted rate
-    assert all(rates[k] == 0.0 for k in range(10, 15))     # occlusion: 0
+    assert [rates[k] for k in range(8)] == [10.0 + k for k in range(8)]   # near empty changes nothing
+    assert all(rates[k] == 17.0 for k in range(8, 11))     # capped at the last accepted rate
+    assert all(rates[k] == 0.0 for k in range(11, 15))     # occlusion: 0
     records = sim.records
     d = decisions(records)
-    assert d[5]["decision"] == "alarm_cap" and d[5]["alarms"] == ["near_empty"]
+    assert d[5]["decision"] == "feed" and d[5]["alarms"] == ["near_empty"]
+    assert d[8]["decision"] == "alarm_cap"
     assert (5.0, "alarm_raised:near_empty") in events(records)
-    assert (10.0, "alarm_raised:occlusion") in events(records)
+    assert (11.0, "alarm_raised:occlusion") in events(records)
+    alarms = [(r["t_s"], r["name"], r["priority"], r["state"]) for r in records if r["kind"] == "alarm"]
+    assert alarms == [(5.0, "syringe_near_empty", "low", "raised"), (8.0, "pump_comms_lost", "medium", "raised"),
+                      (11.0, "pump_occlusion", "high", "raised")]
 
 
 def test_can_emcy_is_logged_and_caps_at_once():
@@ -771,7 +819,7 @@ def test_can_no_sync_cycles_on_the_timer_hold_fallback_and_heartbeats_go_on():
     # SYNC and BIS stop after 4; the pump is still heard (heartbeats). The loop cycles on
     # its timer at 4 + 1.5, then every period_s: hold and fallback within a period of their
     # times (4 + 2, 4 + 4), and our heartbeat keeps its 1 s alone.
-    s = SupervisorSettings(hold_s=2, fallback_after_s=4, fallback_rate_mg_min=7.0)
+    s = SupervisorSettings(hold_s=2, fallback_after_s=4, fallback_max_mg_min=7.0)
     world = World(ticks=5, samples=every_tick(5), heartbeat_stops_at=100)
     sim = run_can(world, supervisor_settings=s, max_cycles=10)
     records = sim.records
@@ -1011,7 +1059,7 @@ def test_serial_remote_control_refused_is_taken_again_before_the_next_cycle():
 
 
 def test_serial_frames_stopped_keep_alive_hold_and_fallback_on_the_timer():
-    s = SupervisorSettings(hold_s=5, fallback_after_s=10, fallback_rate_mg_min=6.0)
+    s = SupervisorSettings(hold_s=5, fallback_after_s=10, fallback_max_mg_min=6.0)
     samples = {k: [sample(float(k), bis=70.0)] for k in range(3)}
     sim = run_serial(samples, supervisor_settings=s, until_s=14.5)
     assert sim.reason == "test over"
@@ -1138,3 +1186,103 @@ def test_log_lines_are_the_reference_encoding_of_every_kind_of_value():
         assert line == _ENCODER.encode(_jsonable(reference)), (value, line)
     assert json.loads(lines[values.index(frozenset({"b", "a"}))])["value"] == ["a", "b"]
     assert json.loads(lines[len(values)])["value"] == "nan"
+
+
+# --- start, restart, state file, anti-windup (issue 13) --------------------------------------
+
+def _can_pump_at(sim, rate_mg_min=0.0, infusing=False, alarm_flags=0):
+    sim.pump.info = FakePumpInfo(rate_actual_ml_h=rate_mg_min * 6.0, infusing=infusing, alarm_flags=alarm_flags)
+
+
+def _alarms(records, state="raised"):
+    return [(r["name"], r["priority"]) for r in records if r["kind"] == "alarm" and r["state"] == state]
+
+
+def test_can_a_controller_that_finds_the_pump_infusing_starts_from_its_rate():
+    # a restart: the pump delivers 26 mg/min; PID at BIS 53 would say about 7 mg/min
+    from controller.pid import PID
+    sim = make_can(World(ticks=10, samples={k: [sample(float(k), bis=53.0 + 0.1 * k)] for k in range(10)}),
+                   algorithm=PID())
+    _can_pump_at(sim, 26.0, infusing=True)
+    sim.run()
+    first = sim.pump.commands[0][1]
+    assert abs(first - 26.0) <= 0.01 * 10 / 60           # one quantum of 0.01 ml/h at 10 mg/ml
+    assert [r for r in sim.records if r["kind"] == "track"][0]["reason"] == "bumpless"
+    track = [r for r in sim.records if r["kind"] == "track"][0]
+    assert track["algorithm_rate_mg_min"] < 10.0           # what a fresh PID would have sent
+    rates = [rate for _, rate in sim.pump.commands]
+    assert all(abs(b - a_) < 2.0 for a_, b in zip(rates, rates[1:]))   # and it moves on from there
+
+
+def test_can_a_pump_idle_at_zero_is_a_new_anaesthetic_not_tracked():
+    sim = run_can(World(ticks=5, samples=every_tick(5)))
+    assert sim.pump.commands[0][1] == 20.0                  # the algorithm's own first rate
+    assert sim.alg.tracked == [] and not [r for r in sim.records if r["kind"] == "track"]
+
+
+def test_can_a_stopped_pump_without_state_asks_for_manual_control_and_stays_at_zero(capsys):
+    world = World(ticks=20, samples=every_tick(20))
+    sim = make_can(world)
+    _can_pump_at(sim, 0.0, infusing=False, alarm_flags=int(pp.Alarm.COMMS_LOST))
+    sim.run()
+    assert all(rate == 0.0 for _, rate in sim.pump.commands)
+    assert ("manual_control", "high") in _alarms(sim.records)
+    assert sim.alg.calls == []                               # nothing fed: no guess
+    assert "alarm high manual_control raised" in capsys.readouterr().err
+
+
+def test_can_a_stopped_pump_is_restarted_at_resume_rate_once_its_alarm_is_cleared():
+    world = World(ticks=12, samples=every_tick(12), alarm_flags={0: int(pp.Alarm.COMMS_LOST), 3: 0})
+    sim = make_can(world, resume_rate_mg_min=12.0)
+    _can_pump_at(sim, 0.0, infusing=False, alarm_flags=int(pp.Alarm.COMMS_LOST))
+    sim.run()
+    rates = dict(sim.pump.commands)
+    assert [rates[k] for k in range(3)] == [0.0, 0.0, 0.0]   # comms_lost: acknowledged first
+    assert rates[3] == 12.0                                   # then the given rate, bumpless
+    assert sim.pump.acks and sim.alg.tracked[0] == 12.0
+    assert ("infusion_restarted", "medium") in _alarms(sim.records)
+
+
+def test_the_state_file_carries_a_restart_and_a_corrupt_one_is_said_and_ignored(tmp_path):
+    from controller.pid import PID
+    from controller.state_file import StateFile
+    path = tmp_path / "state.json"
+    samples = {k: [sample(float(k), bis=70.0 - 0.5 * k)] for k in range(20)}
+    first = make_can(World(ticks=20, samples=samples), algorithm=PID(), state_file=StateFile(path))
+    first.run()
+    saved = json.loads(path.read_text())
+    assert saved["algorithm"] == "pid" and saved["supervisor_state"]["bis_state"] == "ok"
+    assert saved["algorithm_state"]["integral"] == pytest.approx(first.alg.integral, abs=0.2)
+    # a new process 10 s later, its clock at 0 (the file says when, on that clock)
+    path.write_text(json.dumps({**saved, "t_s": -10.0}))
+    err = io.StringIO()
+    second = make_can(World(ticks=3, samples={k: [sample(float(k), bis=60.0)] for k in range(3)}),
+                      algorithm=PID(), state_file=StateFile(path), alarm_stream=err)
+    _can_pump_at(second, first.pump.commands[-1][1], infusing=True)
+    second.run()
+    state = next(r for r in second.records if r["kind"] == "state")
+    assert state["taken"] and "taken over" in err.getvalue()
+    assert second.alg.derivative == pytest.approx(saved["algorithm_state"]["derivative"], abs=5.0)
+    # corrupt: random bytes, then another algorithm's state
+    for content, words in ((bytes(range(256)), "unreadable"), (b'{"format": "tiva-hil-con', "not JSON"),
+                           (path.read_text().replace('"pid"', '"amcnfc"', 1).encode(), "algorithm 'amcnfc'")):
+        path.write_bytes(content)
+        err = io.StringIO()
+        third = make_can(World(ticks=2, samples=every_tick(2)), state_file=StateFile(path), alarm_stream=err)
+        assert third.run().reason == "max_cycles"
+        state = next(r for r in third.records if r["kind"] == "state")
+        assert not state["taken"] and words in state["message"] and words in err.getvalue()
+
+
+def test_anti_windup_the_algorithm_is_told_the_capped_rate():
+    # the supervisor caps at 20 mg/min where the PID would give 50: its integral follows what
+    # was delivered, so when BIS falls the rate comes down at once, not after unwinding
+    from controller.pid import PID
+    samples = {k: [sample(float(k), bis=80.0 if k < 30 else 45.0)] for k in range(40)}
+    sim = run_can(World(ticks=40, samples=samples), algorithm=PID(),
+                  supervisor_settings=SupervisorSettings(rate_max_mg_min=20.0, fallback_max_mg_min=10.0))
+    tracked = [r for r in sim.records if r["kind"] == "track"]
+    assert tracked and all(r["reason"] == "delivered" and r["delivered_mg_min"] == 20.0 for r in tracked)
+    rates = dict(sim.pump.commands)
+    assert all(rates[k] == 20.0 for k in range(1, 30))
+    assert rates[31] < 5.0                     # BIS below target: the rate drops at once

@@ -27,6 +27,7 @@ from emulators.patient import table_patient
 from tools.faults_check import check_expectations, fault_outcomes, read_record
 from tools.records import read_trend
 from tools.scenario import parse_scenario
+from protocol import bis_binary as bb
 from tools.session import run_session
 
 HEADER = """
@@ -37,7 +38,7 @@ phase = "induction"
 # BIS monitor faults, on the BIS line, and an empty syringe at the end (no nurse).
 BIS_SESSION = HEADER + """
 name = "faults-bis"
-induction_s = 560
+induction_s = 600
 [patient]
 table = 13
 [pump]
@@ -159,6 +160,14 @@ decision = "alarm_cap"
 pump_state = "stopped"
 alarms = ["empty"]
 record_complete = true
+
+[[events]]
+t_s = 565
+kind = "bis_stale"
+duration_s = 20
+note = "last, on the empty pump: the wire is checked here (the outcome: faults/bis-stale.toml)"
+[events.expect]
+record_complete = true
 """
 
 # The CAN bus, the pump itself, the controller process.
@@ -256,7 +265,7 @@ volume_ml = 5
 [events.expect]
 detected_by = "pump"
 within_s = 1
-decision = "alarm_cap"
+decision = "none"
 pump_state = "infusing"
 alarms = ["near_empty"]
 record_complete = true
@@ -386,7 +395,8 @@ def test_every_fault_kind_is_injected_by_a_session_with_its_expected_outcome():
 # --- the BIS side -------------------------------------------------------------------------
 
 @pytest.mark.parametrize("kind", ["sensor_off", "lead_off", "artifact", "noise_burst", "bis_unplugged",
-                                  "serial_corruption", "serial_loss", "latency", "syringe_empty"])
+                                  "serial_corruption", "serial_loss", "latency", "syringe_empty",
+                                  "bis_stale"])
 def test_bis_session_fault_has_its_expected_outcome(bis_session, kind):
     assert_expected(bis_session, kind)
 
@@ -414,6 +424,35 @@ def test_bis_faults_are_logged_with_their_simulation_times(bis_session):
     frames_bytes = unplugged["tx_bytes_silenced"]              # the same 20 s of frames
     assert 0.03 * frames_bytes < corrupted < 0.07 * frames_bytes
     assert 0.03 * frames_bytes < lost < 0.07 * frames_bytes
+
+
+def test_bis_stale_repeats_the_last_frame_on_the_monitors_line(bis_session):
+    """What the BIS monitor wrote (bis-serial.bin): the frame of 564 s again at every second of
+    the fault (565 to 585 s), byte for byte; then fresh frames, numbered by the monitor's second."""
+    scenario, out = bis_session
+    raw = (out / "bis-serial.bin").read_bytes()     # what passed the fault layer, corrupted bytes too
+    frames, i = [], 0
+    while i + 10 <= len(raw):             # whole frames with a good checksum, as they were written
+        n = int.from_bytes(raw[i + 4:i + 6], "little")
+        frame = raw[i:i + 10 + n]
+        if (raw[i:i + 2] == b"\xba\xab" and len(frame) == 10 + n
+                and sum(frame[2:-2]) & 0xFFFF == int.from_bytes(frame[-2:], "little")):
+            frames.append(frame)
+            i += 10 + n
+        else:
+            i += 1
+    decoder = bb.BisBinaryDecoder()
+    packets = [(f, p) for f in frames for p in decoder.feed(f)
+               if isinstance(p, bb.DataPacket) and isinstance(p.message, bb.ProcessedVars)]
+    seqs = [p.msg_seq for _, p in packets]
+    at = seqs.index(564)
+    frozen = packets[at][0]
+    assert [f for f, _ in packets[at + 1:at + 21]] == [frozen] * 20
+    assert seqs[at + 21:at + 24] == [585, 586, 587] and packets[at + 21][0] != frozen
+    assert seqs[at - 3:at] == [561, 562, 563]
+    ends = {e["id"]: e for e in read_record(out).events if e["kind"] == "fault_end"}
+    counts = ends[f"e{event_index(scenario, 'bis_stale')}"]["counts"]
+    assert counts["samples_repeated"] == 20 and counts["samples_withheld"] == 0
 
 
 def test_noise_burst_is_on_the_measured_bis_only(bis_session):

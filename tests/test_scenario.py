@@ -180,7 +180,8 @@ def test_a_fault_on_a_wire_the_session_does_not_have_is_refused(text, key_path):
 
 def test_every_kind_accepts_exactly_its_parameters():
     values = {"duration_s": 5, "sqi_pct": 20, "std_bis": 4, "port": "bis", "rate": 0.1,
-              "delay_ms": 50, "link": "bis", "jitter_ms": 5, "volume_ml": 3, "restart_after_s": 10}
+              "delay_ms": 50, "link": "bis", "jitter_ms": 5, "volume_ml": 3, "restart_after_s": 10,
+              "state_file": "deleted"}
     for kind, params in EVENT_KINDS.items():
         body = "".join(f"{k} = {values[k]!r}\n".replace("'", '"') for k in params)
         event = parse(f"[[events]]\nt_s = 1\nkind = \"{kind}\"\n{body}").events[0]

@@ -11,9 +11,16 @@ from controller.supervisor import (KINDS, Decision, PumpObservation, Supervisor,
                                    SupervisorSettings, supervisor_settings_fields)
 
 
-def good(t_s, bis=60.0, **kw):
+_VARYING = object()
+
+
+def good(t_s, bis=_VARYING, **kw):
+    """A valid sample; BIS moves a little with t_s, as a live EEG's does (a value unchanged
+    for frozen_after_s is a frozen monitor)."""
     fields = dict(sqi_pct=95.0)
     fields.update(kw)
+    if bis is _VARYING:
+        bis = 60.0 + 0.1 * (t_s % 5) if isinstance(t_s, (int, float)) and math.isfinite(t_s) else 60.0
     return BisSample(t_s=t_s, bis=bis, **fields)
 
 
@@ -23,10 +30,20 @@ def heard(t_s, alarms=(), emcy_alarms=(), emcy_codes=(), last_heard=None):
 
 
 def feed_tick(sup, t_s, rate, pump=None, sample=None):
-    """One tick with a valid sample: check, the 'algorithm' says `rate`, decide."""
+    """One tick with a valid sample: check, the 'algorithm' says `rate`, decide; the pump
+    takes the rate (as the loop tells the supervisor)."""
     check = sup.check_sample(sample or good(t_s), t_s)
     assert check.fed
-    return sup.decide(t_s, rate, pump if pump is not None else heard(t_s))
+    return delivered(sup, sup.decide(t_s, rate, pump if pump is not None else heard(t_s)))
+
+
+def delivered(sup, decision):
+    sup.delivered(decision.t_s, decision.rate_mg_min)
+    return decision
+
+
+def idle_tick(sup, t_s, pump=None):
+    return delivered(sup, sup.decide(t_s, None, pump if pump is not None else heard(t_s)))
 
 
 # -- rule 1: what reaches the algorithm --------------------------------------------------
@@ -69,11 +86,17 @@ def test_sqi_threshold_and_artifact_are_settings():
 # -- rule 2: no valid BIS: keep, hold, fallback ---------------------------------------------
 
 def test_nothing_before_the_first_valid_sample():
-    sup = Supervisor(SupervisorSettings(hold_s=5, fallback_after_s=10, fallback_rate_mg_min=8))
+    # a new anaesthetic: no drug without a monitor, however long (the loss counts from the start)
+    sup = Supervisor(SupervisorSettings(hold_s=5, fallback_after_s=10, fallback_max_mg_min=8,
+                                        manual_after_s=20))
+    kinds = {}
     for t in range(30):
         sup.check_sample(good(t, sensor_ok=False), t)
-        d = sup.decide(t, None, heard(t))
-        assert (d.kind, d.rate_mg_min) == ("wait_bis", 0.0)
+        d = idle_tick(sup, t)
+        assert d.rate_mg_min == 0.0
+        kinds[t] = d.kind
+    assert [kinds[t] for t in (0, 4, 5, 9, 10, 19, 20, 29)] == [
+        "wait_bis", "wait_bis", "hold", "hold", "fallback", "fallback", "manual", "manual"]
     assert "sensor_off" in d.reason
 
 
@@ -85,7 +108,7 @@ def run_gap(sup, bad_sample=None, until=40):
     for t in range(11, until):
         if bad_sample is not None:
             assert not sup.check_sample(bad_sample(t), t).fed
-        out[t] = sup.decide(t, None, heard(t))
+        out[t] = idle_tick(sup, t)
     return out
 
 
@@ -94,7 +117,7 @@ def run_gap(sup, bad_sample=None, until=40):
                          ids=["frames_stopped", "sensor_off", "sqi_low"])
 def test_hold_then_fallback_to_the_configured_rate(bad_sample):
     sup = Supervisor(SupervisorSettings(hold_s=5, fallback_after_s=12, fallback="rate",
-                                        fallback_rate_mg_min=8.0))
+                                        fallback_max_mg_min=8.0))
     out = run_gap(sup, bad_sample)
     # last valid at t=10: keep up to t=14, hold from 15 (gap 5), fallback from 22 (gap 12)
     for t in range(11, 15):
@@ -111,7 +134,7 @@ def test_hold_then_fallback_to_the_configured_rate(bad_sample):
 
 
 def test_fallback_stop_commands_zero_and_a_valid_sample_recovers():
-    sup = Supervisor(SupervisorSettings(hold_s=5, fallback_after_s=12, fallback="stop"))
+    sup = Supervisor(SupervisorSettings(hold_s=5, fallback_after_s=12, fallback="stop", resume_after_s=0))
     out = run_gap(sup, until=30)
     assert out[29].kind == "fallback" and out[29].rate_mg_min == 0.0
     d = feed_tick(sup, 30, 17.0)
@@ -146,16 +169,16 @@ def test_an_alarm_caps_the_rate_at_the_last_accepted_rate():
     sup = Supervisor()
     for t in range(5):
         feed_tick(sup, t, 10.0 + t)           # 10 .. 14
-    d = feed_tick(sup, 5, 30.0, heard(5, alarms={"near_empty"}))
+    d = feed_tick(sup, 5, 30.0, heard(5, alarms={"setpoint_refused"}))
     assert (d.kind, d.rate_mg_min) == ("alarm_cap", 14.0)
-    assert "alarm_raised:near_empty" in d.changes
-    d = feed_tick(sup, 6, 8.0, heard(6, alarms={"near_empty"}))
+    assert "alarm_raised:setpoint_refused" in d.changes
+    d = feed_tick(sup, 6, 8.0, heard(6, alarms={"setpoint_refused"}))
     assert d.rate_mg_min == 8.0               # decreases pass
-    d = feed_tick(sup, 7, 16.0, heard(7, alarms={"near_empty"}))
+    d = feed_tick(sup, 7, 16.0, heard(7, alarms={"setpoint_refused"}))
     assert d.rate_mg_min == 14.0              # the cap stays the rate accepted before the alarm
     d = feed_tick(sup, 8, 30.0, heard(8))
     assert (d.kind, d.rate_mg_min) == ("feed", 30.0)
-    assert "alarm_cleared:near_empty" in d.changes
+    assert "alarm_cleared:setpoint_refused" in d.changes
 
 
 @pytest.mark.parametrize("alarm", ["occlusion", "empty", "air_in_line", "fault"])
@@ -177,10 +200,10 @@ def test_an_emcy_alone_stops_increases_and_is_reported():
 
 
 def test_alarm_cap_applies_to_the_fallback_rate_too():
-    sup = Supervisor(SupervisorSettings(hold_s=2, fallback_after_s=4, fallback_rate_mg_min=10.0))
+    sup = Supervisor(SupervisorSettings(hold_s=2, fallback_after_s=4, fallback_max_mg_min=10.0))
     feed_tick(sup, 0, 5.0)
     for t in range(1, 10):
-        d = sup.decide(t, None, heard(t, alarms={"battery_low"} if t >= 2 else ()))
+        d = idle_tick(sup, t, heard(t, alarms={"setpoint_refused"} if t >= 2 else ()))
     assert d.conditions == ("fallback", "alarm_cap") and d.kind == "alarm_cap"
     assert d.rate_mg_min == 5.0
 
@@ -270,7 +293,7 @@ def test_the_rate_leaving_is_always_finite_and_in_range(ticks):
 
 @pytest.mark.parametrize("field, value", [
     ("hold_s", 0), ("fallback_after_s", -1), ("fallback", "pause"), ("min_sqi_pct", 120),
-    ("fallback_rate_mg_min", 60.0), ("rate_max_mg_min", float("nan")), ("pump_silent_after_s", 0),
+    ("fallback_max_mg_min", 60.0), ("rate_max_mg_min", float("nan")), ("pump_silent_after_s", 0),
     ("reject_artifact", "yes"), ("zero_rate_alarms", "occlusion"),
 ])
 def test_bad_settings_name_the_field(field, value):

@@ -2,7 +2,7 @@
 
     hil controller --endpoints run/endpoints.json --algorithm amcnfc [--pump can|serial]
                    [--target 50] [--seed N] [--setting KEY=VALUE ...] [--log FILE]
-                   [--wait-endpoints SECONDS]
+                   [--state FILE] [--resume-rate MG_MIN] [--wait-endpoints SECONDS]
 
 Everything is checked before anything starts (one error line, exit 2): the
 algorithm and its settings, the supervisor's (`--setting supervisor.hold_s=20`)
@@ -28,6 +28,7 @@ import time
 
 from controller.algorithms import ALGORITHMS, make_algorithm, settings_fields
 from controller.loop import ControlLog, ControlLoop, LoopSettings
+from controller.state_file import StateFile
 from controller.supervisor import Supervisor, SupervisorSettings, supervisor_settings_fields
 from protocol import pump_profile
 from protocol.clock import ClockError, join_clock
@@ -54,6 +55,14 @@ def register(subparsers) -> None:
                         help="an algorithm setting (e.g. k=0.5), or supervisor.KEY / loop.KEY; "
                              "VALUE is JSON (numbers, true, [..]) or text; repeatable")
     parser.add_argument("--log", metavar="FILE", help="JSON-lines log (appended; default: standard output)")
+    parser.add_argument("--state", metavar="FILE",
+                        help="keep the algorithm's and the supervisor's state in FILE (written atomically "
+                             "each second of the clock) and take it over at start: a restart carries on. "
+                             "A missing, corrupt or foreign file is said and ignored")
+    parser.add_argument("--resume-rate", type=float, metavar="MG_MIN",
+                        help="if the pump stopped itself while no controller ran and no state says at what "
+                             "rate, restart the infusion at this rate (otherwise the controller asks for "
+                             "manual control and does not start it)")
     parser.add_argument("--wait-endpoints", type=float, default=DEFAULT_WAIT_ENDPOINTS_S, metavar="SECONDS",
                         help=f"how long to wait for the endpoints file (default {DEFAULT_WAIT_ENDPOINTS_S:g})")
     parser.set_defaults(func=run)
@@ -175,14 +184,25 @@ def run(args) -> int:
     alg_settings, sup_settings, loop_settings = parse_settings(args.setting, args.algorithm)
     try:
         algorithm = make_algorithm(args.algorithm, target_bis=args.target, seed=args.seed, **alg_settings)
-        supervisor = Supervisor(SupervisorSettings(**sup_settings))
+        supervisor_settings = SupervisorSettings(**sup_settings)
         settings = LoopSettings(**loop_settings)
     except (ValueError, TypeError) as error:
         raise UsageError(str(error)) from None
+    if args.resume_rate is not None and not (
+            math.isfinite(args.resume_rate) and 0 <= args.resume_rate <= supervisor_settings.rate_max_mg_min):
+        raise UsageError(f"--resume-rate must be a rate in mg/min from 0 to "
+                         f"{supervisor_settings.rate_max_mg_min:g}, got {args.resume_rate}")
+    state_file = None
+    if args.state is not None:
+        folder = os.path.dirname(os.path.abspath(args.state))
+        if os.path.isdir(args.state) or not os.path.isdir(folder):
+            raise UsageError(f"--state: {args.state} must be a file in an existing folder")
+        state_file = StateFile(args.state, every_s=settings.state_every_s, max_age_s=settings.state_max_age_s)
     if not (math.isfinite(args.wait_endpoints) and args.wait_endpoints >= 0):
         raise UsageError(f"--wait-endpoints must be a number of seconds >= 0, got {args.wait_endpoints}")
     config = check_endpoints(wait_for_endpoints(args.endpoints, args.wait_endpoints), args.pump,
                              args.endpoints)
+    supervisor = Supervisor(supervisor_settings, bis_mode=config["bis_mode"])
     try:
         log = ControlLog(args.log)
     except OSError as error:
@@ -202,7 +222,8 @@ def run(args) -> int:
             clock.close()
             return 1
         loop = ControlLoop(bis, pump, algorithm, supervisor, log, settings=settings,
-                           endpoints_path=args.endpoints, clock=clock)
+                           endpoints_path=args.endpoints, clock=clock, state_file=state_file,
+                           resume_rate_mg_min=args.resume_rate)
         loop.install_signal_handlers()
         try:
             reason = loop.run()

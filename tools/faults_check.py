@@ -40,6 +40,13 @@ t1 + 30 s at most (WINDOW_AFTER_S), that end excluded.
 - `recovered_within_s`: from t1, the first tick at which the supervisor fed
   the algorithm and the pump delivered the rate it decided (within
   0.05 mg/min + 2 %), no later than this.
+- `operator_alarms`: every alarm named was raised by the controller (its
+  `alarm` records: bis_lost, bis_stale, manual_control, ...) in the window;
+  `manual_control` no later than manual_after_s (300 s) after t0.
+- `loss_rate_bounded`: a BIS loss never raises the dose: the delivered rate
+  from t0 (excluded) to t1 is never above the highest rate delivered from
+  t0 - 60 s to t0 (the rate in force as the loss began included), plus one
+  step of the pump's rate resolution.
 - `record_complete`: trend.csv has one row per second from 0 to the end,
   events.jsonl and controller.jsonl parse line by line, the rig logged its
   end and the fault's start (and end, for a fault with a duration).
@@ -56,11 +63,14 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from controller.supervisor import KINDS, SupervisorSettings
 from tools.records import read_trend
 from tools.scenario import Event, Scenario
 
 ROUTINE_DECISIONS = ("feed", "keep", "wait_bis")
-DECISION_KINDS = ("pump_silent", "alarm_cap", "bounded", "fallback", "hold", "feed", "keep", "wait_bis")
+DECISION_KINDS = KINDS
+LOOKBACK_S = SupervisorSettings().fallback_lookback_s
+MANUAL_AFTER_S = SupervisorSettings().manual_after_s
 DETECTORS = ("controller", "pump")
 PUMP_STATES = ("infusing", "stopped")
 WINDOW_AFTER_S = 30.0
@@ -106,6 +116,9 @@ class FaultOutcome:
     pump_state: str | None = None     # infusing, stopped, mixed (None: no rows)
     recovered_s: float | None = None  # after t1
     fault_counts: dict = field(default_factory=dict)  # what the fault did (its fault_end)
+    operator_alarms: dict = field(default_factory=dict)   # controller alarm -> first raised, s after t0
+    loss_rate_max: float | None = None     # highest delivered rate in (t0, t1]
+    before_rate_max: float | None = None   # highest delivered rate in [t0 - LOOKBACK_S, t0]
     record_complete: bool = False
     record_problems: tuple[str, ...] = ()
 
@@ -257,6 +270,11 @@ def _outcome(scenario: Scenario, record: Record, index: int) -> FaultOutcome:
             if name not in alarms:
                 alarms.append(name)
     first = min(detections, key=lambda k: detections[k][0]) if detections else None
+    operator = {}
+    for entry in record.controller:
+        if (entry.get("kind") == "alarm" and entry.get("state") == "raised"
+                and _in(entry.get("t_s"), t0, window_end) and entry.get("name") not in operator):
+            operator[entry.get("name")] = entry["t_s"] - t0
 
     decision_end = min(window_end, t1 + max(within or 0.0, DECISION_GRACE_S))
     decisions, decision_times = [], {}
@@ -278,6 +296,8 @@ def _outcome(scenario: Scenario, record: Record, index: int) -> FaultOutcome:
     if t_col is not None and rate_col is not None:
         rate_at = {int(t): float(r) for t, r in zip(t_col, rate_col)}
         rates = [rate_at[t] for t in sorted(rate_at) if settled_from <= t < settled_to]
+    during = [r for t, r in rate_at.items() if t0 < t <= t1]
+    before = [r for t, r in rate_at.items() if t0 - LOOKBACK_S <= t <= t0]
 
     recovered = None
     for tick in sorted(k for k in by_tick if k >= t1):
@@ -297,6 +317,8 @@ def _outcome(scenario: Scenario, record: Record, index: int) -> FaultOutcome:
         decisions=tuple(decisions), decision_times=decision_times, alarms=tuple(alarms),
         pump_rates=tuple(rates), pump_state=_pump_state(rates), recovered_s=recovered,
         fault_counts=dict(end.get("counts", {})) if end else {},
+        operator_alarms=operator, loss_rate_max=max(during) if during else None,
+        before_rate_max=max(before) if before else None,
         record_complete=not problems, record_problems=tuple(problems))
 
 
@@ -305,14 +327,15 @@ def _outcome(scenario: Scenario, record: Record, index: int) -> FaultOutcome:
 def check_expectations(scenario: Scenario, session_dir: Path) -> list[CheckResult]:
     """One CheckResult per expected item of every scenario event with an `expect`."""
     record = read_record(session_dir)
+    quantum = scenario.pump.rate_resolution_ml_h * scenario.pump.concentration_mg_ml / 60.0
     results = []
     for index, event in enumerate(scenario.events):
         if event.expect is not None:
-            results += check_outcome(event, _outcome(scenario, record, index))
+            results += check_outcome(event, _outcome(scenario, record, index), quantum)
     return results
 
 
-def check_outcome(event: Event, outcome: FaultOutcome) -> list[CheckResult]:
+def check_outcome(event: Event, outcome: FaultOutcome, rate_quantum_mg_min: float = 0.0) -> list[CheckResult]:
     x = event.expect
     out = []
 
@@ -362,6 +385,20 @@ def check_outcome(event: Event, outcome: FaultOutcome) -> list[CheckResult]:
     if x.recovered_within_s is not None:
         r = outcome.recovered_s
         add("recovered_within_s", x.recovered_within_s, r, r is not None and r <= x.recovered_within_s + 1e-9)
+    if x.operator_alarms is not None:
+        raised = outcome.operator_alarms
+        missing = [a for a in x.operator_alarms if a not in raised]
+        late = [a for a in x.operator_alarms if a == "manual_control" and a in raised
+                and raised[a] > MANUAL_AFTER_S + 1.0]
+        add("operator_alarms", list(x.operator_alarms), sorted(raised), not missing and not late,
+            "; ".join([f"missing {', '.join(missing)}"] * bool(missing)
+                      + [f"manual_control at +{raised['manual_control']:g} s (> {MANUAL_AFTER_S:g})"] * bool(late)
+                      + [", ".join(f"{a} +{d:g} s" for a, d in raised.items())]))
+    if x.loss_rate_bounded is not None:
+        during, before = outcome.loss_rate_max, outcome.before_rate_max
+        bounded = during is None or (before is not None and during <= before + rate_quantum_mg_min + 1e-9)
+        add("loss_rate_bounded", x.loss_rate_bounded, bounded, bounded == x.loss_rate_bounded,
+            f"highest {during} mg/min during the loss, {before} in the {LOOKBACK_S:g} s before")
     if x.record_complete is not None:
         add("record_complete", x.record_complete, outcome.record_complete,
             outcome.record_complete == x.record_complete, "; ".join(outcome.record_problems))

@@ -203,6 +203,8 @@ class Expect:
     alarms: tuple[str, ...] | None = None
     recovered_within_s: float | None = None
     record_complete: bool | None = None
+    operator_alarms: tuple[str, ...] | None = None   # raised by the controller in the window
+    loss_rate_bounded: bool | None = None   # a BIS loss: never above the rate of the minute before
 
 
 @dataclass(frozen=True)
@@ -305,7 +307,7 @@ EVENT_KINDS = FAULT_KINDS      # kind -> {parameter: Param}, in the order the wr
 _CAN_ONLY_KINDS = CAN_ONLY_KINDS  # kinds that act on the CAN bus, so need pump.face = "can"
 
 EXPECT_KEYS = ("detected_by", "within_s", "decision", "pump_state", "alarms",
-               "recovered_within_s", "record_complete")
+               "recovered_within_s", "record_complete", "operator_alarms", "loss_rate_bounded")
 
 
 # --- reading and validating ---------------------------------------------------
@@ -774,11 +776,11 @@ def _read_expect(table: _Table) -> Expect:
             continue
         if name in ("within_s", "recovered_within_s"):
             value = _check_number(table, key_path, value, 0.0, MAX_DURATION_S, low_open=True)
-        elif name == "alarms":
+        elif name in ("alarms", "operator_alarms"):
             if not isinstance(value, list) or not all(isinstance(a, str) and a for a in value):
                 table.fail(key_path, f"must be an array of alarm names (strings), got {_show(value)}")
             value = tuple(value)
-        elif name == "record_complete":
+        elif name in ("record_complete", "loss_rate_bounded"):
             if not isinstance(value, bool):
                 table.fail(key_path, f"must be true or false, got {_show(value)}")
         elif not isinstance(value, str) or not value.strip():

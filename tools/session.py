@@ -13,6 +13,8 @@ per-run fields tools/records.py lists)
   rig.log, controller.stderr.log    the processes' own diagnostics
   metrics.json       per scored phase
   session.png        BIS and infusion rate against time
+  report.md          the session's report, from the record (tools/report.py
+                     build_session_report: figures of merit, operator alarms)
 """
 from __future__ import annotations
 
@@ -56,11 +58,17 @@ def session_wall_limit_s(scenario: Scenario) -> float:
     return STARTUP_LIMIT_S + scenario.duration_s / scenario.clock.speed
 
 
-def controller_command(scenario: Scenario, endpoints: Path, log_path: Path) -> list[str]:
+STATE_FILE = "controller-state.json"   # the controller's state, in the session folder
+
+
+def controller_command(scenario: Scenario, endpoints: Path, log_path: Path,
+                       state_path: Path | None = None) -> list[str]:
     command = [sys.executable, "-m", "tools.cli", "controller", "--endpoints", str(endpoints),
                "--algorithm", scenario.algorithm.name, "--pump", scenario.pump.face,
                "--target", repr(scenario.target_bis), "--seed", str(scenario.algorithm.seed),
                "--log", str(log_path), "--wait-endpoints", str(STARTUP_LIMIT_S)]
+    if state_path is not None:
+        command += ["--state", str(state_path)]
     for key, value in scenario.algorithm.settings:
         command += ["--setting", f"{key}={json.dumps(value)}"]
     return command
@@ -134,6 +142,18 @@ class _Controller:
                 and self.process.poll() is not None and self.process.returncode != 0)
 
 
+def _spoil_state(path: Path, how: str) -> None:
+    """What a controller_kill fault does to the state file before the restart."""
+    if how == "deleted":
+        path.unlink(missing_ok=True)
+    elif how == "truncated":      # a disk or a copy that lost the end of it
+        try:
+            data = path.read_bytes()
+        except FileNotFoundError:
+            return
+        path.write_bytes(data[:len(data) // 2])
+
+
 class _ControllerKills:
     """The session's part of the controller_kill fault (emulators/faults.py).
 
@@ -198,8 +218,10 @@ class _ControllerKills:
                 continue
             if event.get("kind") == "fault_start":
                 self.controller.kill()
+                state_file = (event.get("params") or {}).get("state_file", "kept")
+                _spoil_state(self.events_path.parent / STATE_FILE, state_file)
                 _append_event(self.events_path.parent, "controller_killed", t_s=event.get("t_s"),
-                              id=event.get("id"))
+                              id=event.get("id"), state_file=state_file)
                 self._continue("the controller kill")
             elif event.get("kind") == "fault_end" and "ended_by" not in event:
                 before = self._connections()
@@ -227,7 +249,8 @@ def run_session(scenario: Scenario, out_dir: Path, wall_limit_s: float | None = 
     """Run one scenario through the processes; always leave a readable record."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    for stale in ("trend.csv", "events.jsonl", "controller.jsonl", "can.log", "metrics.json"):
+    for stale in ("trend.csv", "events.jsonl", "controller.jsonl", "can.log", "metrics.json", "report.md",
+                  STATE_FILE):
         (out_dir / stale).unlink(missing_ok=True)
     scenario_path = out_dir / "scenario.toml"
     scenario_path.write_text(scenario_to_toml(scenario))
@@ -242,7 +265,8 @@ def run_session(scenario: Scenario, out_dir: Path, wall_limit_s: float | None = 
     with open(out_dir / "rig.log", "w") as rig_log, open(out_dir / "controller.stderr.log", "w") as ctl_log:
         rig = subprocess.Popen(rig_command(scenario, scenario_path, out_dir, endpoints, run_dir), stdout=rig_log,
                                stderr=subprocess.STDOUT, env=env, start_new_session=True)
-        controller = _Controller(controller_command(scenario, endpoints, out_dir / "controller.jsonl"),
+        controller = _Controller(controller_command(scenario, endpoints, out_dir / "controller.jsonl",
+                                                    out_dir / STATE_FILE),
                                  ctl_log, env)
         controller.start()
         kills = _ControllerKills(out_dir, endpoints, controller, problems)
@@ -281,7 +305,17 @@ def run_session(scenario: Scenario, out_dir: Path, wall_limit_s: float | None = 
     result.metrics = write_metrics(scenario, out_dir)
     if plots:
         draw_plots(scenario, out_dir)
+    write_session_report(out_dir)
     return result
+
+
+def write_session_report(out_dir: Path) -> Path | None:
+    """report.md of the session (a report that cannot be written loses nothing of the record)."""
+    from tools.report import build_session_report
+    try:
+        return build_session_report(out_dir)
+    except (OSError, ValueError):
+        return None
 
 
 def write_metrics(scenario: Scenario, out_dir: Path) -> dict:
