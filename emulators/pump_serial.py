@@ -24,14 +24,21 @@ What it does, in the spec's terms:
   commands get NOT_REMOTE until the host takes remote control again, which
   acknowledges AL_COMTO (spec) unless an occlusion, empty or fault alarm
   that has ended is also waiting for acknowledgement: then ALARM_ACK (project
-  extension) acknowledges them all;
+  extension; in the "gh" dialect the pump's keypad) acknowledges them all;
 - `INF_RATE^x^ml/h` sets the model's rate on receipt, `INF_STOP` stops it (the
   wire refuses 0 ml/h, so that is how a host commands 0): after either, and
   before its reply is written, `link.command_received()` tells the rig (its
   tick log: when the cycle's command came), whether the pump accepted the
   command or refused it;
 - `publish(t_s)` sends nothing (a real GH never speaks unprompted); it is
-  where the face notices a watchdog expiry, new alarms and a power cycle.
+  where the face notices a watchdog expiry, new alarms and a power cycle;
+- `dialect` (`protocol.asena.DIALECTS`): "hil", the default, answers the
+  project extensions (INF_CONC, ALARM_ACK); "gh" answers as a real GH, which
+  does not know them: UNKNOWN_COMMAND, whatever their fields, with or without
+  remote control, and nothing changes. Every other frame gets the same bytes
+  in both. Without ALARM_ACK an ended occlusion, empty or fault alarm is
+  acknowledged at the pump, as on a real GH's keypad (the rig's nurse:
+  emulators/faults.py, the syringe swap in emulators/rig.py).
 Nothing is clamped: out-of-range values get OUT_OF_RANGE, and a refusal by
 the model (PumpRefusal) is mapped to the matching error code.
 """
@@ -81,7 +88,9 @@ class FaceCounters:
 class AsenaPumpFace:
     def __init__(self, port, pump: SyringePump, link=None, serial_number: str = DEFAULT_SERIAL,
                  watchdog_timeout_s: float | None = None, drug_name: str = DEFAULT_DRUG,
-                 syringe_brand: str = DEFAULT_SYRINGE_BRAND):
+                 syringe_brand: str = DEFAULT_SYRINGE_BRAND, dialect: str = a.DEFAULT_DIALECT):
+        if dialect not in a.DIALECTS:
+            raise ValueError(f"AsenaPumpFace dialect must be one of {', '.join(a.DIALECTS)}, got {dialect!r}")
         if watchdog_timeout_s is None:   # the pump's setting, so the rig configures it through PumpConfig
             watchdog_timeout_s = pump.config.watchdog_timeout_s
         if not (isinstance(watchdog_timeout_s, (int, float)) and not isinstance(watchdog_timeout_s, bool)
@@ -99,6 +108,7 @@ class AsenaPumpFace:
         self.watchdog_timeout_s = float(watchdog_timeout_s)
         self.drug_name = drug_name
         self.syringe_brand = syringe_brand
+        self.dialect = dialect
         self.decoder = a.AsenaDecoder(report_errors=True)
         self.counters_ = FaceCounters()
         self.remote = False                # remote control enabled
@@ -201,7 +211,7 @@ class AsenaPumpFace:
         self.port.write(a.encode_reply(reply))
 
     def _answer(self, frame: a.AsenaFrame, t_s: float) -> a.AsenaReply:
-        command = a.parse_command(frame, self.pump.rate_limit_ml_h)
+        command = a.parse_command(frame, self.pump.rate_limit_ml_h, self.dialect)
         if isinstance(command, a.ErrorReply):
             return command
         if command.NEEDS_REMOTE and not self.remote:
@@ -242,7 +252,8 @@ class AsenaPumpFace:
 
     def _acknowledge_host_loss(self) -> None:
         """Retaking remote control acknowledges AL_COMTO (spec), but never an
-        occlusion, empty or fault alarm in passing: those wait for ALARM_ACK."""
+        occlusion, empty or fault alarm in passing: those wait for ALARM_ACK
+        (or, in the "gh" dialect, the keypad)."""
         latched = self.pump.alarms
         if Alarm.COMMS_LOST not in latched:
             return

@@ -60,6 +60,8 @@ from emulators.pump_model import Alarm, PumpConfig, SyringePump
 from emulators.record import EventLog, TrendWriter
 from emulators.simulated_patient import SimulatedPatient, rate_at
 from protocol import pump_profile
+from protocol.asena import DEFAULT_DIALECT as ASENA_DEFAULT_DIALECT
+from protocol.asena import DIALECTS as ASENA_DIALECTS
 from protocol.links import open_can
 
 log = logging.getLogger("hil.rig")
@@ -97,6 +99,9 @@ class RigConfig:
     drift_cv: float = 0.10
     drift_tau_s: float = 1800.0
     pump_face: str = "both"
+    # the Asena face's dialect (protocol.asena.DIALECTS): "hil" with the project's
+    # extensions, "gh" as a real Alaris Asena GH (no extensions)
+    pump_serial_dialect: str = ASENA_DEFAULT_DIALECT
     bis_mode: str = "binary"
     bis_processing: str = "ideal"
     bis_ascii_period_s: int = 5
@@ -131,6 +136,7 @@ class RigConfig:
                 raise ValueError(f"{name} must be one of {', '.join(map(str, allowed))}, got {value!r}")
         check("clock", self.clock, CLOCKS)
         check("pump face", self.pump_face, PUMP_FACES)
+        check("Asena dialect", self.pump_serial_dialect, ASENA_DIALECTS)
         check("BIS mode", self.bis_mode, BIS_MODES)
         check("BIS ASCII period", self.bis_ascii_period_s, (1, 5))
         disturbance_profile(self.disturbance)  # raises on an unknown name
@@ -350,9 +356,10 @@ class Rig:
             pump_pty = PtyPort(run_dir / "pump", capture_path=capture("pump-serial"))
             self.channels["pump"] = pump_pty.counts("pump")
             pump_port = self.faults.wrap_port("pump", pump_pty)
-            self.serial_face = AsenaPumpFace(pump_port, self.pump, link=self.face_link("pump-serial"))
+            self.serial_face = AsenaPumpFace(pump_port, self.pump, link=self.face_link("pump-serial"),
+                                             dialect=cfg.pump_serial_dialect)
             self.faces.append(self.serial_face)
-            self.endpoints["pump_serial"] = str(run_dir / "pump")
+            self.endpoints.update(pump_serial=str(run_dir / "pump"), pump_serial_dialect=cfg.pump_serial_dialect)
         if cfg.pump_face in ("can", "both"):
             from emulators.pump_can import CanopenPumpFace
             can_config = cfg.can

@@ -6,7 +6,9 @@ Layers (DESIGN.md, "Layering inside a protocol"):
   answer them);
 - messages: one frozen dataclass per command (host -> pump) and per reply
   (pump -> host), units in field names; `encode(message)`,
-  `parse_command(frame)` for the pump side, `parse_reply(frame)` for the host.
+  `parse_command(frame)` for the pump side (in the project's dialect, or a
+  real GH's without the project extensions: `DIALECTS`), `parse_reply(frame)`
+  for the host.
 
 Nothing here raises on wire input. The byte layouts, ranges, timing and where
 the project chose (the running-state token, the error reply, the alarm texts)
@@ -51,6 +53,16 @@ RATE_MAX_BY_SYRINGE_ML = {5: 150.0, 10: 300.0, 20: 600.0, 30: 800.0, 50: 1200.0}
 PROTOCOL_VERSION = "Asena Rev 2.1.5"   # what a real GH answered to COMMS_PROTOCOL
 MASKED_KEY = "****"                     # a real GH echoes the key masked
 MAX_ECHOED_NAME = 32                    # longer unknown command names are answered as "?"
+
+# --- dialects: what a pump understands (protocol/spec/asena.md, "Dialects") -------------
+DIALECT_HIL = "hil"     # the project's own: the recorded protocol plus the project extensions
+DIALECT_GH = "gh"       # a real Alaris Asena GH: the recorded protocol only
+DIALECTS = (DIALECT_HIL, DIALECT_GH)
+DEFAULT_DIALECT = DIALECT_HIL
+DIALECT_HELP = {
+    DIALECT_HIL: "the project's own, with its extensions INF_CONC and ALARM_ACK",
+    DIALECT_GH: "as a real Alaris Asena GH, no extensions (they get UNKNOWN_COMMAND)",
+}
 
 
 # --- CRC and the remote-control key --------------------------------------------
@@ -802,13 +814,21 @@ _COMMAND_PARSERS["INF_RATE"] = (
     lambda args, rate_max: RateQuery() if not args else _parse_rate_set(args, rate_max))
 
 
-def parse_command(frame: AsenaFrame, rate_max_ml_h: float = RATE_MAX_ML_H) -> Command | ErrorReply:
+def parse_command(frame: AsenaFrame, rate_max_ml_h: float = RATE_MAX_ML_H,
+                  dialect: str = DEFAULT_DIALECT) -> Command | ErrorReply:
     """A frame from the host as a typed command, or the ErrorReply the pump
     should send (unknown command, bad argument, rate outside
     RATE_MIN_ML_H..rate_max_ml_h, which a pump sets to its syringe's limit).
-    Remote-control and alarm checks are the pump's (see NEEDS_REMOTE)."""
+    Remote-control and alarm checks are the pump's (see NEEDS_REMOTE).
+
+    `dialect` (DIALECTS): "hil" reads the project extensions too; "gh" does
+    not know them, as a real GH: their names get UNKNOWN_COMMAND like any other
+    unknown name, whatever their fields. Raises ValueError for an unknown
+    dialect (a programming error, never wire input)."""
+    if dialect not in DIALECTS:
+        raise ValueError(f"Asena dialect must be one of {', '.join(DIALECTS)}, got {dialect!r}")
     parser = _COMMAND_PARSERS.get(frame.command)
-    if parser is None:
+    if parser is None or (dialect != DIALECT_HIL and frame.command in EXTENSION_COMMAND_NAMES):
         # echo the name only while the reply stays well inside MAX_FRAME_BYTES
         name = frame.command if len(frame.command) <= MAX_ECHOED_NAME else "?"
         return error_reply(name, ErrorCode.UNKNOWN_COMMAND)
@@ -957,7 +977,8 @@ def parse_reply(frame: AsenaFrame) -> Reply | UnparsedReply:
 # acknowledges an alarm. The project adds two commands, clearly outside the
 # recorded protocol (EXTENSION_COMMAND_TYPES, EXTENSION_REPLY_TYPES; see
 # protocol/spec/asena.md, "Project extensions"). A real GH answers them with
-# its own error; a host then falls back to a configured concentration.
+# its own error; a host then falls back to a configured concentration. The
+# "gh" dialect of parse_command does not know them (UNKNOWN_COMMAND).
 CONCENTRATION_DECIMALS = 3
 
 
@@ -996,6 +1017,8 @@ class AlarmAckReply(AsenaReply):
 
 EXTENSION_COMMAND_TYPES: tuple[type, ...] = (ConcentrationQuery, AlarmAck)
 EXTENSION_REPLY_TYPES: tuple[type, ...] = (ConcentrationReply, AlarmAckReply)
+# what the "gh" dialect does not know (parse_command answers UNKNOWN_COMMAND)
+EXTENSION_COMMAND_NAMES: frozenset[str] = frozenset(cls.NAME for cls in EXTENSION_COMMAND_TYPES)
 
 
 def _reply_concentration(args):

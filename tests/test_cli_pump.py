@@ -51,3 +51,56 @@ def test_the_daemons_asena_face_reports_the_watchdog_in_force(tmp_path, options,
             assert ask(port, "COMMS_RESPONSE_MAX") == a.CommsResponseMaxReply(watchdog_ms)
     finally:
         assert daemon.stop() == 0
+
+
+# --- --dialect: the Asena face's (protocol/spec/asena.md, "Dialects") ---------------------------
+DIALECT_ERROR = ("--dialect must be one of hil, gh (hil, the project's own, with its extensions INF_CONC "
+                 "and ALARM_ACK; gh, as a real Alaris Asena GH, no extensions (they get UNKNOWN_COMMAND)), "
+                 "got {value!r}")
+
+
+@pytest.mark.parametrize("command", [["pump", "--face", "serial"], ["rig", "--clock", "realtime", "--pump", "serial"]],
+                         ids=["pump", "rig"])
+@pytest.mark.parametrize("value", ["nonsense", "GH", "", "hil "])
+def test_an_unknown_dialect_is_one_line_naming_the_option_exit_2(capsys, tmp_path, command, value):
+    # --duration: were the value let through, the command would run (and end) instead
+    assert main([*command, "--duration", "1", "--run-dir", str(tmp_path), "--dialect", value]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"hil {command[0]}: error: " + DIALECT_ERROR.format(value=value)]
+    assert not list(tmp_path.iterdir())                       # nothing started
+
+
+@pytest.mark.parametrize("command, face_option", [(["pump", "--face", "can"], "--face"),
+                                                  (["rig", "--pump", "can"], "--pump"),
+                                                  (["rig", "--pump", "none"], "--pump")])
+def test_a_dialect_without_the_serial_face_is_refused(capsys, tmp_path, command, face_option):
+    assert main([*command, "--duration", "1", "--run-dir", str(tmp_path), "--dialect", "gh"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"hil {command[0]}: error: --dialect is the Asena serial face's: it needs {face_option} "
+                   f"serial or both (got {face_option} {command[-1]})"]
+
+
+def test_a_missing_dialect_value_is_argparses_error_naming_the_option(capsys):
+    with pytest.raises(SystemExit) as info:
+        main(["pump", "--dialect"])
+    assert info.value.code == 2
+    assert "argument --dialect: expected one argument" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("command", [("pump", "--face", "serial", "--clock", "realtime"),
+                                     ("rig", "--pump", "serial", "--clock", "realtime")], ids=["pump", "rig"])
+@pytest.mark.parametrize("options, dialect", [((), "hil"), (("--dialect", "gh"), "gh"), (("--dialect", "hil"), "hil")],
+                         ids=["default", "gh", "hil"])
+def test_the_dialect_reaches_the_asena_face_and_the_endpoints(tmp_path, command, options, dialect):
+    daemon = start_daemon(tmp_path, *command, *options)
+    try:
+        assert daemon.endpoints["pump_serial_dialect"] == dialect
+        with serial.Serial(daemon.endpoints["pump_serial"], ASENA_BAUD, timeout=0.05) as port:
+            answer = ask(port, "INF_CONC")
+            if dialect == "gh":
+                assert answer == a.ErrorReply("INF_CONC", a.ErrorCode.UNKNOWN_COMMAND, "unknown command")
+            else:
+                assert answer == a.ConcentrationReply(10.0)
+            assert ask(port, "COMMS_PROTOCOL") == a.CommsProtocolReply()     # the rest as before
+    finally:
+        assert daemon.stop() == 0

@@ -2,7 +2,10 @@
 
 1. `hil pump` runs as a separate process (realtime, --speed 10) and
    `hil conformance pump-serial|pump-can --endpoints FILE` passes: every
-   clause passes or is n/a with a reason, and the exit status is 0.
+   clause passes or is n/a with a reason, and the exit status is 0. So does
+   pump-serial against `hil pump --dialect gh` (as a real GH: the project
+   extensions' clauses n/a) and against the Asena face of `hil rig` on its
+   defaults (the scenario's pump, not `hil pump`'s).
 2. Broken devices: the rig runs in-process (a thread) with a face subclassed
    to be wrong in one point; the clause for that point fails, with evidence
    saying why, and the device still answers afterwards.
@@ -42,14 +45,22 @@ from tools.conformance import pump_can, pump_serial
 
 ROOT = Path(__file__).resolve().parents[1]
 SPEED = 10
-EXPECTED_NA = {"pump-serial": {"ASENA-6.8", "ASENA-6.9"}, "pump-can": set()}
+NO_ALARM_NO_SYRINGE = {"ASENA-6.8", "ASENA-6.9"}     # the wire cannot cause them
+# the devices under test: (suite, the command that runs the device, clauses n/a)
+DEVICES = {
+    "serial": ("pump-serial", ("pump", "--face", "serial"), NO_ALARM_NO_SYRINGE),
+    "can": ("pump-can", ("pump", "--face", "can"), set()),
+    "serial-gh": ("pump-serial", ("pump", "--face", "serial", "--dialect", "gh"),
+                  NO_ALARM_NO_SYRINGE | {"ASENA-7.1", "ASENA-7.2"}),        # no project extensions
+    "rig-serial": ("pump-serial", ("rig", "--pump", "serial", "--duration", str(10**6)), NO_ALARM_NO_SYRINGE),
+}
 
 
-# ----- 1. the suites pass against `hil pump` -------------------------------------------------------------
-def _start_daemon(face: str, run_dir: Path) -> tuple[subprocess.Popen, Path]:
+# ----- 1. the suites pass against `hil pump` (and the rig's pump) -------------------------------------
+def _start_daemon(command: tuple, run_dir: Path) -> tuple[subprocess.Popen, Path]:
     endpoints = run_dir / "endpoints.json"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "tools.cli", "pump", "--face", face, "--clock", "realtime", "--speed", str(SPEED),
+        [sys.executable, "-m", "tools.cli", *command, "--clock", "realtime", "--speed", str(SPEED),
          "--endpoints", str(endpoints), "--run-dir", str(run_dir)],
         cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     return proc, endpoints
@@ -59,18 +70,19 @@ def _wait_endpoints(proc: subprocess.Popen, path: Path, timeout_s: float = 20.0)
     deadline = time.monotonic() + timeout_s
     while not path.exists():
         if proc.poll() is not None:
-            raise AssertionError(f"hil pump ended ({proc.returncode}): {proc.stderr.read().decode()}")
-        assert time.monotonic() < deadline, "hil pump wrote no endpoints file"
+            raise AssertionError(f"{' '.join(proc.args[3:])} ended ({proc.returncode}): {proc.stderr.read().decode()}")
+        assert time.monotonic() < deadline, f"{' '.join(proc.args[3:])} wrote no endpoints file"
         time.sleep(0.05)
     return path
 
 
 @pytest.fixture(scope="module")
 def daemons(tmp_path_factory):
-    """Both faces, each in its own `hil pump` process (started together)."""
-    started = {face: _start_daemon(face, tmp_path_factory.mktemp(f"pump-{face}")) for face in ("serial", "can")}
+    """Every device of DEVICES, each in its own process (started together)."""
+    started = {name: _start_daemon(command, tmp_path_factory.mktemp(f"device-{name}"))
+               for name, (_, command, _) in DEVICES.items()}
     try:
-        yield {face: _wait_endpoints(proc, path) for face, (proc, path) in started.items()}
+        yield {name: _wait_endpoints(proc, path) for name, (proc, path) in started.items()}
     finally:
         for proc, _ in started.values():
             proc.send_signal(signal.SIGTERM)
@@ -81,10 +93,11 @@ def daemons(tmp_path_factory):
                 proc.kill()
 
 
-@pytest.mark.parametrize("suite, face", [("pump-serial", "serial"), ("pump-can", "can")])
-def test_suite_passes_on_hil_pump(daemons, suite, face, tmp_path, capsys):
+@pytest.mark.parametrize("device", list(DEVICES))
+def test_suite_passes_on_the_emulated_pump(daemons, device, tmp_path, capsys):
+    suite, _, expected_na = DEVICES[device]
     report_path = tmp_path / "report.json"
-    status = cli.main(["conformance", suite, "--endpoints", str(daemons[face]), "--json", str(report_path)])
+    status = cli.main(["conformance", suite, "--endpoints", str(daemons[device]), "--json", str(report_path)])
     out = capsys.readouterr().out
     report = json.loads(report_path.read_text())
     bad = {c["id"]: c["evidence"] for c in report["clauses"] if c["status"] == "fail"}
@@ -93,12 +106,17 @@ def test_suite_passes_on_hil_pump(daemons, suite, face, tmp_path, capsys):
     ids = [c["id"] for c in report["clauses"]]
     assert ids == [c.id for c in get_suite(suite).clauses]          # every clause ran, in order
     na = {c["id"] for c in report["clauses"] if c["status"] == "n/a"}
-    assert na == EXPECTED_NA[suite]
+    assert na == expected_na
     assert all(c["evidence"] for c in report["clauses"])            # pass and n/a both say why
     assert all(set(c) >= {"id", "title", "spec_ref", "status", "evidence", "duration_s"} for c in report["clauses"])
     for clause_id in ids:                                           # the table has a row per clause
         assert re.search(rf"^{re.escape(clause_id)}\s+(pass|n/a)\s", out, re.M)
     assert f"{len(ids)} clauses: {len(ids) - len(na)} pass, 0 fail, {len(na)} n/a" in out
+    if device == "serial-gh":                                       # n/a, with a note saying why
+        evidence = {c["id"]: c["evidence"] for c in report["clauses"]}
+        for clause_id, name in (("ASENA-7.1", "INF_CONC"), ("ASENA-7.2", "ALARM_ACK")):
+            assert f"{name} -> !ERROR^{name}^UNKNOWN_COMMAND^" in evidence[clause_id]
+            assert "does not have the project's extension" in evidence[clause_id]
 
 
 # ----- 2. broken devices ----------------------------------------------------------------------------------

@@ -14,7 +14,7 @@ import time
 
 import pytest
 
-from controller.pump_serial_client import AsenaPumpClient, PumpPortLost, PumpTimeout
+from controller.pump_serial_client import AsenaPumpClient, PumpPortLost, PumpProtocolError, PumpTimeout
 from emulators.pump_model import Alarm, PumpConfig, SyringePump
 from emulators.pump_serial import DEFAULT_SERIAL, AsenaPumpFace
 from emulators.pty_port import PtyPort
@@ -394,6 +394,27 @@ def test_client_uses_the_pumps_concentration(make_rig):
     assert client.connect().concentration_mg_ml == 20.0
     result = client.cycle(20.0)
     assert (result.rate_ml_h, rig.pump.rate_set_ml_h) == (60.0, 60.0)
+    client.close()
+
+
+def test_client_of_a_gh_dialect_pump_needs_a_configured_concentration(make_rig):
+    """A pump in the gh dialect, as a real GH, does not know INF_CONC: the driver then
+    converts with the concentration it was given (not the pump's, which it cannot
+    learn), and without one refuses to connect, naming INF_CONC. ALARM_ACK is unknown
+    too (tests/test_asena_dialects.py has the face's side)."""
+    rig = make_rig(PumpConfig(concentration_mg_ml=20.0), dialect="gh")
+    client = AsenaPumpClient(str(rig.path))
+    with pytest.raises(PumpProtocolError, match="INF_CONC.*UNKNOWN_COMMAND"):
+        client.connect()
+    client.close()
+    client = AsenaPumpClient(str(rig.path), concentration_mg_ml=10.0)
+    info = client.connect()
+    assert (info.concentration_mg_ml, info.concentration_source) == (10.0, "configured")
+    result = client.cycle(20.0)
+    assert result.ok and (result.rate_ml_h, rig.pump.rate_set_ml_h) == (120.0, 120.0)
+    with pytest.raises(PumpProtocolError, match="ALARM_ACK.*UNKNOWN_COMMAND"):
+        client.acknowledge_alarms()
+    assert client.cycle(20.0).ok                                  # the refusal changed nothing
     client.close()
 
 

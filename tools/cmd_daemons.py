@@ -13,7 +13,7 @@ from emulators.patient import NOMINAL_PATIENT, table_patient
 from emulators.pump_model import PumpConfig
 from emulators.rig import CLOCKS, Rig, RigConfig
 from tools.cmd_patient import read_rates
-from tools.cmd_rig import can_option
+from tools.cmd_rig import can_option, dialect_argument, dialect_option
 from tools.records import read_trend
 from tools.scenario import DEFAULT_WATCHDOG_MS, WATCHDOG_MS_RANGE
 from tools.usage import UsageError
@@ -44,6 +44,7 @@ def register(subparsers) -> None:
                            "keep-alive before AL_COMTO, reported by COMMS_RESPONSE_MAX; "
                            f"{WATCHDOG_MS_RANGE[0]}..{WATCHDOG_MS_RANGE[1]} (default {DEFAULT_WATCHDOG_MS}, "
                            "as a real GH). On CAN the host sets it (consumer heartbeat time)")
+    dialect_argument(pump)
     _common(pump)
     pump.set_defaults(func=run_pump)
 
@@ -84,6 +85,7 @@ def _paths(args) -> dict:
 
 def run_pump(args) -> int:
     can = can_option(args.can)
+    dialect = dialect_option(args.dialect, args.face, "--face")
     low_ms, high_ms = WATCHDOG_MS_RANGE
     if not low_ms <= args.watchdog_ms <= high_ms:
         raise UsageError(f"--watchdog-ms must be an integer from {low_ms} to {high_ms} (ms), "
@@ -92,6 +94,8 @@ def run_pump(args) -> int:
         pump = PumpConfig(concentration_mg_ml=args.concentration, syringe_ml=args.syringe,
                           on_host_loss=args.on_host_loss, watchdog_timeout_s=args.watchdog_ms / 1000)
         extra = {"pump_node_id": args.node_id} if args.node_id is not None else {}
+        if dialect is not None:
+            extra["pump_serial_dialect"] = dialect
         config = RigConfig(patient=table_patient(NOMINAL_PATIENT), pump_face=args.face, pump=pump, can=can,
                            bis_monitor=False, **extra, **_paths(args))
     except ValueError as error:

@@ -9,6 +9,7 @@ from pathlib import Path
 
 from emulators.clock_server import HangGuard
 from emulators.rig import BIS_MODES, CLOCKS, PUMP_FACES, Rig
+from protocol.asena import DEFAULT_DIALECT, DIALECT_HELP, DIALECTS
 from tools.rig_setup import rig_config
 from tools.scenario import ScenarioError, load_scenario
 from tools.usage import UsageError
@@ -30,6 +31,7 @@ def register(subparsers) -> None:
                    help="lockstep: end the run when a participant lets no time move for this long "
                         "(wall clock, default 60)")
     p.add_argument("--pump", choices=PUMP_FACES, default="both", help="the pump's wire face (default both)")
+    dialect_argument(p)
     p.add_argument("--bis-mode", choices=BIS_MODES)
     p.add_argument("--bis-processing", choices=("ideal", "realistic"))
     p.add_argument("--noise", action="store_true", help="add BIS measurement noise (needs --seed)")
@@ -44,6 +46,29 @@ def register(subparsers) -> None:
     p.add_argument("--tick-log", action="store_true",
                    help="write ticks.csv in the record folder: each tick's wall-clock times (for hil bench)")
     p.set_defaults(func=run)
+
+
+def dialect_argument(parser) -> None:
+    """--dialect: the Asena face's dialect. Checked by dialect_option (one line, exit 2), not
+    by argparse's choices (a usage block and an error line)."""
+    parser.add_argument(
+        "--dialect", metavar="{" + ",".join(DIALECTS) + "}",
+        help="the Asena serial face's dialect: " + "; ".join(f"{k}, {v}" for k, v in DIALECT_HELP.items())
+             + f" (default {DEFAULT_DIALECT}; protocol/spec/asena.md, Dialects)")
+
+
+def dialect_option(dialect: str | None, face: str, face_option: str) -> str | None:
+    """--dialect checked against the choices and the pump face (`face_option` names the
+    option that chose the face); None when not given (the default)."""
+    if dialect is None:
+        return None
+    if dialect not in DIALECTS:
+        raise UsageError(f"--dialect must be one of {', '.join(DIALECTS)} "
+                         f"({'; '.join(f'{k}, {v}' for k, v in DIALECT_HELP.items())}), got {dialect!r}")
+    if face not in ("serial", "both"):
+        raise UsageError(f"--dialect is the Asena serial face's: it needs {face_option} serial or both "
+                         f"(got {face_option} {face})")
+    return dialect
 
 
 def can_option(text: str | None) -> dict | None:
@@ -67,7 +92,8 @@ def run(args) -> int:
                          "is caught by --hang-guard SECONDS (wall clock, default 60)")
     overrides = dict(duration_s=args.duration, clock=args.clock, speed=args.speed,
                      hang_guard_s=args.hang_guard, pump_face=args.pump, bis_mode=args.bis_mode,
-                     bis_processing=args.bis_processing)
+                     bis_processing=args.bis_processing,
+                     pump_serial_dialect=dialect_option(args.dialect, args.pump, "--pump"))
     if args.patient is not None:
         from emulators.patient import table_patient
         try:

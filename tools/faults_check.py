@@ -390,10 +390,12 @@ def check_outcome(event: Event, outcome: FaultOutcome, rate_quantum_mg_min: floa
         missing = [a for a in x.operator_alarms if a not in raised]
         late = [a for a in x.operator_alarms if a == "manual_control" and a in raised
                 and raised[a] > MANUAL_AFTER_S + 1.0]
+        notes = [f"missing {', '.join(missing)}"] if missing else []
+        if late:
+            notes.append(f"manual_control at +{raised['manual_control']:g} s (> {MANUAL_AFTER_S:g})")
+        notes.append(", ".join(f"{a} +{d:g} s" for a, d in raised.items()))
         add("operator_alarms", list(x.operator_alarms), sorted(raised), not missing and not late,
-            "; ".join([f"missing {', '.join(missing)}"] * bool(missing)
-                      + [f"manual_control at +{raised['manual_control']:g} s (> {MANUAL_AFTER_S:g})"] * bool(late)
-                      + [", ".join(f"{a} +{d:g} s" for a, d in raised.items())]))
+            "; ".join(notes))
     if x.loss_rate_bounded is not None:
         during, before = outcome.loss_rate_max, outcome.before_rate_max
         bounded = during is None or (before is not None and during <= before + rate_quantum_mg_min + 1e-9)

@@ -173,7 +173,7 @@ class PumpSpec:
     fill_ml: float = 50.0               # volume in the syringe at the start
     on_host_loss: str = "stop"
     watchdog_ms: int = DEFAULT_WATCHDOG_MS  # Asena face only (on CAN the host sets it: heartbeat time)
-    rate_resolution_ml_h: float = 0.1   # the pump's quantization of a set rate
+    rate_resolution_ml_h: float = 0.01  # the pump's quantization of a set rate
     startup_delay: bool = False         # syringe compliance delay at start and rate changes
     swap_below_ml: float = 5.0          # a nurse swaps in a full syringe below this (0: never)
 
@@ -655,7 +655,7 @@ def _read_pump(table: _Table | None) -> PumpSpec:
     spec = PumpSpec(face=face, concentration_mg_ml=concentration, syringe_ml=float(syringe),
                     fill_ml=fill, on_host_loss=table.choice("on_host_loss", HOST_LOSS, "stop"),
                     watchdog_ms=table.integer("watchdog_ms", DEFAULT_WATCHDOG_MS, *WATCHDOG_MS_RANGE),
-                    rate_resolution_ml_h=table.number("rate_resolution_ml_h", 0.1, 0.0, 10.0,
+                    rate_resolution_ml_h=table.number("rate_resolution_ml_h", 0.01, 0.0, 10.0,
                                                       low_open=True),
                     startup_delay=table.boolean("startup_delay", False),
                     swap_below_ml=table.number("swap_below_ml", 5.0, 0.0, float(syringe)))

@@ -9,7 +9,11 @@ against the rig's pseudo-terminal and a real pump on a real port.
 Clause ids follow the spec's `##` sections: 1 Physical layer, 2 Frame
 (2.1 Receiving, 2.2 Single-bit errors), 3 Conversation and timing,
 4 Commands (4.1 Rates, 4.2 Numbers on the wire), 5 Replies (5.1 Status
-reply, 5.2 Alarms), 6 Errors, 7 Project extensions.
+reply, 5.2 Alarms), 6 Errors, 7 Project extensions. Nothing requires the
+extensions: a pump that answers them ERROR^<name>^UNKNOWN_COMMAND (`hil pump
+--dialect gh`, as the spec expects of a real GH, whose error replies are not
+public) gets n/a for the clauses of section 7, with a note; every other clause
+sends only the recorded commands (and deliberately unknown or broken ones).
 
 Time: the pump's watchdog counts the device's clock (simulation time on the
 rig). The tester works in wall time scaled by the device's speed (from the
@@ -1107,7 +1111,9 @@ def error_no_syringe(ctx: AsenaTester):
 def ext_concentration(ctx: AsenaTester):
     reply = ctx.q("INF_CONC")
     if error_kind(reply) == "UNKNOWN_COMMAND":
-        return not_applicable(f"INF_CONC -> {reply}: the pump does not have the project's extension")
+        return not_applicable(f"INF_CONC -> {reply}: the pump does not have the project's extension "
+                              f"(as a real GH, or the rig's gh dialect); a host takes the concentration "
+                              f"from its configuration")
     f = reply.fields
     c = Checks()
     ok = len(f) == 3 and f[0] == "INF_CONC" and VOLUME_3DP.fullmatch(f[1]) is not None and f[2] == "mg/ml"
@@ -1121,7 +1127,8 @@ def ext_alarm_ack(ctx: AsenaTester):
     ctx.release_remote()
     reply = ctx.q("ALARM_ACK")
     if error_kind(reply) == "UNKNOWN_COMMAND":
-        return not_applicable(f"ALARM_ACK -> {reply}: the pump does not have the project's extension")
+        return not_applicable(f"ALARM_ACK -> {reply}: the pump does not have the project's extension "
+                              f"(as a real GH, or the rig's gh dialect); alarms are acknowledged at the pump")
     c = Checks()
     expect_error(c, "ALARM_ACK released", reply, "ALARM_ACK", "NOT_REMOTE")
     ctx.take_remote()
