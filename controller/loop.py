@@ -10,7 +10,8 @@ lockstep, beside a realtime rig or in front of real devices, and never takes
 time from traffic. Each pass waits until the earliest of its timers (or
 input), then:
 - a control cycle when its trigger came: CAN, a SYNC (the PDO trigger, from
-  whichever node produces it); Asena, a new BIS sample. Every sample that came
+  whichever node produces it: with `sync_producer` the driver makes one every
+  period, `next_sync_s`); Asena, a new BIS sample. Every sample that came
   is checked by the supervisor and the valid ones go to the algorithm, the
   supervisor decides at clock time now, and the rate goes out once (CAN:
   RPDO, with our heartbeat when due; Asena: `cycle(rate)`, its keep-alive first
@@ -655,7 +656,10 @@ class ControlLoop:
             self.log.write("error", now, device="pump", error=f"reading what the pump delivers: {error!r}")
             rate, infusing, alarms = 0.0, False, frozenset()
         stopped_by_alarm = not infusing and bool(alarms - set(self.supervisor.settings.advisory_alarms))
-        notes = self.supervisor.start(now, rate, infusing, stopped_by_alarm, self.resume_rate_mg_min)
+        info = getattr(self.pump.client, "info", None)
+        rate_max = getattr(info, "rate_max_mg_min", None)     # the pump's own limit (syringe, EDS)
+        notes = self.supervisor.start(now, rate, infusing, stopped_by_alarm, self.resume_rate_mg_min,
+                                      rate_max if isinstance(rate_max, (int, float)) else None)
         self.log.write("start", now, pump_rate_mg_min=rate, pump_infusing=infusing, pump_alarms=alarms,
                        resume_rate_mg_min=self.resume_rate_mg_min, start_rate_mg_min=self.supervisor.rate_mg_min,
                        notes=notes)
@@ -690,7 +694,7 @@ class ControlLoop:
         heartbeat, a port to retry."""
         wake = self._next_cycle_s
         if self.pump_kind == "can":
-            wake = min(wake, self.pump.client.next_heartbeat_s)
+            wake = min(wake, self.pump.client.next_heartbeat_s, getattr(self.pump.client, "next_sync_s", math.inf))
         else:
             wake = min(wake, max(self.pump.client.next_keepalive_s, self._keepalive_retry_s))
         if self._bis_lost:
@@ -708,6 +712,8 @@ class ControlLoop:
         now = clock.now()
         if self.pump_kind == "can":
             client = self.pump.client
+            if now >= getattr(client, "next_sync_s", math.inf):
+                client.produce_sync(now)          # --sync-producer: no other node makes SYNC
             triggered = client.take_sync()
             if not triggered and client.bus_closed:
                 self.stop("rig gone: CAN bus closed")

@@ -315,8 +315,18 @@ class CanopenPumpClient:
                  consumer_timeout_ms: int = 3000, pump_timeout_syncs: int | None = None,
                  auto_reinitialise: bool = False, bootup_wait_s: float = DEFAULT_BOOTUP_WAIT_S,
                  sdo_timeout_s: float = DEFAULT_SDO_TIMEOUT_S,
-                 status_wait_s: float = DEFAULT_STATUS_WAIT_S, on_emergency=None, clock=None):
+                 status_wait_s: float = DEFAULT_STATUS_WAIT_S, on_emergency=None, clock=None,
+                 concentration_mg_ml: float | None = None, syringe_ml: float | None = None,
+                 sync_producer: bool = False):
         self.node_id = _check_int("node_id", node_id, 1, 127)
+        for name, value in (("concentration_mg_ml", concentration_mg_ml), ("syringe_ml", syringe_ml)):
+            if value is not None and not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ValueError(f"{name}: must be a number > 0 or None, got {value!r}")
+        self.configured_concentration_mg_ml = concentration_mg_ml
+        self.configured_syringe_ml = syringe_ml
+        self.sync_producer = bool(sync_producer)
+        self.sync_period_s = SYNC_PERIOD_S     # read from the pump's 0x1006 at connect, if it has one
+        self._last_sync_sent_t_s: float | None = None
         self.own_node_id = _check_int("own_node_id", own_node_id, 1, 127)
         if self.own_node_id == self.node_id:
             raise ValueError(f"own_node_id: must differ from the pump's node id {node_id}")
@@ -441,17 +451,45 @@ class CanopenPumpClient:
         self.reinitialisations += 1
         return self.info
 
+    def _read_optional(self, index: int):
+        """An object the pump may not have (a real node need not): its raw value, or None."""
+        try:
+            return self.node.sdo[index].raw
+        except (KeyError, SdoAbortedError):       # not in the EDS, or the node has no such object
+            return None
+
+    def _configured(self, what: str, unit: str, reported, configured):
+        """The value to use: the user's and the pump's must agree when both are known."""
+        if configured is None:
+            if reported is None:
+                raise PumpNotResponding(f"pump node {self.node_id} does not tell its {what}: give it "
+                                        f"(hil controller --{what.split()[-1]})")
+            return reported
+        if reported is not None and abs(reported - configured) > 1e-6 * max(1.0, abs(configured)):
+            raise PumpNotResponding(f"pump node {self.node_id} reports a {what} of {reported:g} {unit}, "
+                                    f"not the {configured:g} {unit} configured: check the pump")
+        return float(configured)
+
     def _configure(self) -> None:
         sdo = self.node.sdo
         try:
+            raw = self._read_optional(pp.CONCENTRATION.index)
+            concentration = self._configured(
+                "concentration", "mg/ml", None if raw is None else pp.wire_to_concentration_mg_ml(raw),
+                self.configured_concentration_mg_ml)
+            syringe_ml = self._configured("syringe", "ml", self._read_optional(pp.SYRINGE_SIZE.index),
+                                          self.configured_syringe_ml)
+            cycle_us = self._read_optional(0x1006)     # communication cycle period (CiA 301)
+            if self.sync_producer and cycle_us:
+                self.sync_period_s = cycle_us / 1e6
             info = PumpInfo(
                 vendor_id=sdo[pp.VENDOR_ID.index][pp.VENDOR_ID.subindex].raw,
                 product_code=sdo[pp.PRODUCT_CODE.index][pp.PRODUCT_CODE.subindex].raw,
                 revision=sdo[pp.REVISION_NUMBER.index][pp.REVISION_NUMBER.subindex].raw,
                 serial_number=sdo[pp.SERIAL_NUMBER.index][pp.SERIAL_NUMBER.subindex].raw,
                 device_name=sdo[pp.DEVICE_NAME.index].raw,
-                concentration_mg_ml=pp.wire_to_concentration_mg_ml(sdo[pp.CONCENTRATION.index].raw),
-                syringe_ml=sdo[pp.SYRINGE_SIZE.index].raw,
+                concentration_mg_ml=concentration,
+                syringe_ml=syringe_ml,
                 rate_min_ml_h=pp.wire_to_rate_ml_h(sdo[pp.RATE_MIN.index].raw),
                 rate_max_ml_h=pp.wire_to_rate_ml_h(sdo[pp.RATE_MAX.index].raw),
                 producer_heartbeat_ms=sdo[pp.PRODUCER_HEARTBEAT_MS.index].raw,
@@ -556,6 +594,24 @@ class CanopenPumpClient:
         if self._last_heartbeat_sent_t_s is None:
             return self.clock.now()
         return self._last_heartbeat_sent_t_s + self.heartbeat_period_s
+
+    @property
+    def next_sync_s(self) -> float:
+        """When we produce the next SYNC (sync_producer; inf otherwise)."""
+        if not (self.sync_producer and self._ready) or self._bus_closed:
+            return math.inf
+        if self._last_sync_sent_t_s is None:
+            return self.clock.now()
+        return self._last_sync_sent_t_s + self.sync_period_s
+
+    def produce_sync(self, t_s: float) -> None:
+        """Send a SYNC (sync_producer: no other node does): the pump answers it with its
+        TPDOs, and it is this end's PDO trigger as any SYNC received (take_sync)."""
+        self._send_frames((pp.SYNC_COB_ID, b""))
+        self._last_sync_sent_t_s = t_s
+        with self._lock:
+            self._sync_count += 1
+        self.stats["syncs"] += 1
 
     def begin_cycle(self, t_s: float) -> None:
         """A control cycle at clock time t_s: a due heartbeat goes with its RPDO (in the same

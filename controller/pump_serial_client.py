@@ -33,10 +33,13 @@ sends it first when due; between cycles the caller keeps its own timer on
 `next_keepalive_s` and calls `keep_alive()` (the pump's watchdog does not care
 whether BIS samples come).
 
-Units: mg/min in, ml/h on the wire, converted with the concentration read from
-the pump (`INF_CONC`, a project extension; a pump that does not know it, such
-as a real GH, answers UNKNOWN_COMMAND and the `concentration_mg_ml` given to
-the constructor is used, or connect() fails saying so). A rate that converts
+Units: mg/min in, ml/h on the wire, converted with the concentration given to
+the constructor (`concentration_mg_ml`, as a host of a real GH must: the
+pump cannot tell it), or else read from the pump (`INF_CONC`, a project
+extension: a pump that does not know it fails connect(), saying so). Only
+the commands a real GH answers are needed (shared/PROTOCOLS.md); with a
+concentration given, no extension is sent. `syringe_ml`, if given, must be
+the size the pump reports (SYRINGE_STATUS). A rate that converts
 to less than the pump's minimum (0.1 ml/h, i.e. 0.0167 mg/min at 10 mg/ml) is
 commanded as a stop; nothing is clamped up or down, so a rate above the
 syringe's limit comes back as the pump's OUT_OF_RANGE error.
@@ -141,7 +144,7 @@ class CycleResult:
 class AsenaPumpClient:
     def __init__(self, port: str, baudrate: int = ASENA_BAUD,
                  reply_timeout_s: float = a.REPLY_TIMEOUT_S, retries: int = 0,
-                 concentration_mg_ml: float | None = None, clock=None):
+                 concentration_mg_ml: float | None = None, syringe_ml: float | None = None, clock=None):
         if not (isinstance(reply_timeout_s, (int, float)) and reply_timeout_s > 0):
             raise ValueError(f"AsenaPumpClient reply_timeout_s must be > 0 s, got {reply_timeout_s!r}")
         if isinstance(retries, bool) or not isinstance(retries, int) or retries < 0:
@@ -154,7 +157,10 @@ class AsenaPumpClient:
         self.baudrate = baudrate
         self.reply_timeout_s = float(reply_timeout_s)
         self.retries = retries
+        if syringe_ml is not None and not (isinstance(syringe_ml, (int, float)) and syringe_ml > 0):
+            raise ValueError(f"AsenaPumpClient syringe_ml must be > 0 or None, got {syringe_ml!r}")
         self.configured_concentration_mg_ml = concentration_mg_ml
+        self.configured_syringe_ml = syringe_ml
         self.info: PumpInfo | None = None
         self.last_status: a.StatusReply | None = None
         self.stale_replies = 0          # replies that came too late or unasked, discarded
@@ -244,16 +250,21 @@ class AsenaPumpClient:
         response_max = self._expect(a.CommsResponseMaxQuery(), a.CommsResponseMaxReply).response_max_ms
         rate_max = self._expect(a.RateMaxSyringeQuery(), a.RateMaxSyringeReply).rate_max_ml_h
         syringe = self._expect(a.SyringeStatusQuery(), a.SyringeStatusReply)
-        reply = self._transact(a.ConcentrationQuery())
-        if isinstance(reply, a.ConcentrationReply):
-            concentration, source = reply.concentration_mg_ml, "pump"
-        elif (isinstance(reply, a.ErrorReply) and reply.code == ErrorCode.UNKNOWN_COMMAND
-              and self.configured_concentration_mg_ml is not None):
+        if self.configured_syringe_ml is not None and syringe.size_ml != self.configured_syringe_ml:
+            raise PumpProtocolError("SYRINGE_STATUS", f"the pump holds a {syringe.size_ml} ml syringe "
+                                    f"({syringe.brand.strip()}), not the {self.configured_syringe_ml:g} ml "
+                                    "configured: check the syringe")
+        if self.configured_concentration_mg_ml is not None:
+            # given by the user, as a real GH cannot tell it: INF_CONC (a project extension)
+            # is not sent at all, so a pump that ignores unknown commands costs nothing
             concentration, source = float(self.configured_concentration_mg_ml), "configured"
         else:
-            raise PumpProtocolError(
-                "INF_CONC", f"{reply} (the pump cannot tell its concentration: give "
-                            f"AsenaPumpClient(concentration_mg_ml=...))")
+            reply = self._transact(a.ConcentrationQuery())
+            if not isinstance(reply, a.ConcentrationReply):
+                raise PumpProtocolError(
+                    "INF_CONC", f"{reply} (the pump cannot tell its concentration, as a real Asena GH "
+                                f"cannot: give it, hil controller --concentration MG_ML)")
+            concentration, source = reply.concentration_mg_ml, "pump"
         self.info = PumpInfo(serial_no, key, version, response_max, rate_max, syringe,
                              concentration, source)
         self.last_status = None
@@ -386,8 +397,15 @@ class AsenaPumpClient:
         return self._expect(a.AlarmQuery(), a.AlarmReply)
 
     def acknowledge_alarms(self) -> a.AlarmReply:
-        """ALARM_ACK (project extension), then ALARM: what is still latched."""
-        self._expect(a.AlarmAck(), a.AlarmAckReply)
+        """Acknowledge the host-loss alarm (AL_COMTO) as a real GH takes it: remote control
+        taken again (REMOTE_CTRL^ENABLED^key; the pump's other alarms are for the person at
+        the pump), then ALARM: what is still latched. ALARM_ACK, a project extension, is
+        sent only to a pump that answered the extensions (its concentration)."""
+        info = self._info()
+        if info.concentration_source == "pump":
+            self._expect(a.AlarmAck(), a.AlarmAckReply)
+        else:
+            self.keep_alive()
         return self.alarm()
 
     def stop(self) -> None:

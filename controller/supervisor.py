@@ -46,7 +46,8 @@ default):
    the last accepted rate and the loop is asked to re-initialise it, at once
    and every `reinitialise_every_s` ("pump_silent", alarm pump_lost).
 5. The algorithm's output is bounded again: a non-finite value is ignored
-   (the rate is kept), anything else clipped to [0, rate_max_mg_min]
+   (the rate is kept), anything else clipped to [0, rate_max_mg_min], and to
+   the pump's own maximum when it told one at start (`pump_rate_max_mg_min`)
    ("bounded").
 
 `decide` returns one Decision per cycle: `kind` names the rule that set the
@@ -257,6 +258,7 @@ class Supervisor:
         s = self.settings
         self.max_sample_age_s = (s.max_sample_age_s if s.max_sample_age_s is not None
                                  else MAX_SAMPLE_AGE_S[bis_mode])
+        self.rate_max_mg_min = s.rate_max_mg_min      # lowered to the pump's own maximum at start()
         self.reset()
 
     def reset(self) -> None:
@@ -296,7 +298,8 @@ class Supervisor:
 
     # -- start ------------------------------------------------------------------------
     def start(self, t_s: float, pump_rate_mg_min: float = 0.0, pump_infusing: bool = False,
-              pump_stopped_by_alarm: bool = False, resume_rate_mg_min: float | None = None) -> list[str]:
+              pump_stopped_by_alarm: bool = False, resume_rate_mg_min: float | None = None,
+              pump_rate_max_mg_min: float | None = None) -> list[str]:
         """What the pump does as the controller starts (after restore() if there was a
         state): the rate to start from. Returns what was decided, for the log.
 
@@ -308,6 +311,9 @@ class Supervisor:
         self._rebase(t_s)
         self._start_t_s = t_s
         notes = []
+        if _number(pump_rate_max_mg_min) and 0 < pump_rate_max_mg_min < self.rate_max_mg_min:
+            self.rate_max_mg_min = float(pump_rate_max_mg_min)
+            notes.append(f"rates capped at the pump's maximum {self.rate_max_mg_min:g} mg/min")
         restored = bool(self._delivered)
         restored_rate = self.delivered_mg_min if restored else None
         if pump_stopped_by_alarm and resume_rate_mg_min is None and not restored_rate:
@@ -330,7 +336,7 @@ class Supervisor:
                 notes.append(f"bumpless start from the pump's rate {rate:g} mg/min")
             else:
                 notes.append("the pump is idle: a new anaesthetic")
-        rate = min(s.rate_max_mg_min, max(0.0, float(rate)))
+        rate = min(self.rate_max_mg_min, max(0.0, float(rate)))
         self._start_rate = self._bis_rate = self.rate_mg_min = rate
         # the rate the pump holds (or is told at once) is the accepted one: no bump under a cap
         self._accepted_rate = rate if not pump_stopped_by_alarm else 0.0
@@ -451,7 +457,7 @@ class Supervisor:
                 bounded = True
                 reasons.append(f"algorithm output {proposed!r} is not a finite number: rate kept")
             else:
-                clipped = min(s.rate_max_mg_min, max(0.0, float(proposed)))
+                clipped = min(self.rate_max_mg_min, max(0.0, float(proposed)))
                 if clipped != proposed:
                     bounded = True
                     reasons.append(f"algorithm output {proposed:g} mg/min bounded to {clipped:g}")
@@ -529,7 +535,7 @@ class Supervisor:
         self._silent = not heard
 
         # last bound: whatever happened above, the rate leaving is in range
-        rate = min(s.rate_max_mg_min, max(0.0, rate))
+        rate = min(self.rate_max_mg_min, max(0.0, rate))
         if not capping:
             self._alarm_free.append((t_s, rate))
             if len(self._alarm_free) > 4096:   # a pump silent for over an hour: thin out the middle

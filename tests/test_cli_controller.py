@@ -90,3 +90,46 @@ def test_settings_are_split_and_typed():
     assert sup == {"fallback": "stop", "hold_s": 20}
     assert loop == {"rig_gone_after_s": 60}
     assert parse_value("true") is True and parse_value("stop") == "stop"
+
+
+# --- in front of real devices: the device options (no endpoints file) -------------------
+
+@pytest.fixture
+def tty(tmp_path):
+    """A real character device standing for a serial port (a pseudo-terminal)."""
+    import os
+    import pty
+    master, slave = pty.openpty()
+    yield os.ttyname(slave)
+    os.close(master)
+    os.close(slave)
+
+
+def test_devices_without_an_endpoints_file_are_checked_one_line_exit_2(capsys, tmp_path, tty):
+    cases = [
+        ([], ["--endpoints", "--bis", "--pump-serial", "--can"]),
+        (["--bis", tty], ["--pump-serial", "--can"]),
+        (["--bis", str(tmp_path / "none"), "--pump-serial", tty], ["--bis", "No such file"]),
+        (["--bis", str(tmp_path), "--pump-serial", tty], ["--bis", "not a serial device"]),
+        (["--bis", tty, "--pump-serial", "/etc/hostname"], ["--pump-serial", "not a serial device"]),
+        (["--bis", tty, "--pump-serial", tty, "--can", '{"interface": "virtual"}'], ["one pump"]),
+        (["--bis", tty, "--can", "can0"], ["--can", "not JSON"]),
+        (["--bis", tty, "--can", '{"channel": "can0"}'], ["--can", "interface"]),
+        (["--bis", tty, "--can", '{"interface": "nonsense"}'], ["--can", "unknown interface 'nonsense'"]),
+        (["--bis", tty, "--can", '{"interface": "virtual"}', "--node-id", "200"], ["--node-id", "1..127"]),
+        (["--bis", tty, "--pump-serial", tty, "--concentration", "0"], ["--concentration"]),
+        (["--bis", tty, "--pump-serial", tty, "--syringe", "-5"], ["--syringe"]),
+        (["--bis", tty, "--pump-serial", tty, "--sync-producer"], ["--sync-producer", "CANopen"]),
+        (["--bis", tty, "--pump-serial", tty, "--bis-mode", "hex"], ["--bis-mode"]),
+        (["--bis", tty, "--pump-serial", tty, "--pump", "can"], ["--pump can", "--pump-serial"]),
+        (["--bis", tty, "--pump-serial", tty, "--resume-rate", "80"], ["--resume-rate", "0 to 50"]),
+        (["--bis", tty, "--pump-serial", tty, "--state", str(tmp_path / "no" / "dir" / "s.json")],
+         ["--state", "existing folder"]),
+    ]
+    for argv, words in cases:
+        try:
+            status, err = run_cli(capsys, "--algorithm", "pid", *argv)
+        except SystemExit as error:        # argparse's own refusals (a bad choice)
+            status, err = error.code, capsys.readouterr().err.strip().splitlines()
+        assert status == 2, (argv, err)
+        assert err and all(word in err[-1] for word in words), (argv, err)

@@ -588,3 +588,26 @@ def test_the_faces_own_reads_of_its_dictionary_equal_what_sdo_serves(make_rig):
     rig.call(lambda: face.node.set_data(pp.PRODUCER_HEARTBEAT_MS.index, 0, (500).to_bytes(2, "little")))
     assert rig.call(lambda: face._od_raw(pp.PRODUCER_HEARTBEAT_MS.index, 0)) == 500
     assert rig.call(compare) > 50
+
+
+def test_a_configured_concentration_and_syringe_must_agree_with_the_pump(make_rig, make_client):
+    from controller.pump_can_client import PumpNotResponding
+    make_rig(PumpConfig(concentration_mg_ml=20.0, syringe_ml=50))
+    with pytest.raises(PumpNotResponding, match="concentration of 20 mg/ml, not the 10 mg/ml configured"):
+        make_client(concentration_mg_ml=10.0).connect()
+    with pytest.raises(PumpNotResponding, match="syringe of 50 ml, not the 20 ml configured"):
+        make_client(concentration_mg_ml=20.0, syringe_ml=20).connect()
+    info = make_client(concentration_mg_ml=20.0, syringe_ml=50).connect()
+    assert (info.concentration_mg_ml, info.syringe_ml) == (20.0, 50)
+
+
+def test_the_client_reads_what_the_pump_delivers_and_its_limit_at_connect(make_rig, make_client):
+    rig = make_rig()
+    client = make_client()
+    client.connect()
+    loop = ControlLoop(client, rate_mg_min=12.0)      # 72 ml/h
+    rig.tick(3)
+    loop.stop()
+    info = make_client().connect()                    # a second controller, as after a restart
+    assert info.infusing and info.rate_actual_ml_h == 72.0
+    assert info.rate_max_mg_min == pytest.approx(1200.0 * 10.0 / 60)

@@ -404,17 +404,35 @@ def test_client_of_a_gh_dialect_pump_needs_a_configured_concentration(make_rig):
     too (tests/test_asena_dialects.py has the face's side)."""
     rig = make_rig(PumpConfig(concentration_mg_ml=20.0), dialect="gh")
     client = AsenaPumpClient(str(rig.path))
-    with pytest.raises(PumpProtocolError, match="INF_CONC.*UNKNOWN_COMMAND"):
+    with pytest.raises(PumpProtocolError, match="INF_CONC.*UNKNOWN_COMMAND.*--concentration"):
         client.connect()
     client.close()
     client = AsenaPumpClient(str(rig.path), concentration_mg_ml=10.0)
+    sent = []                        # every command the driver sends, by type
+    transact = client._transact
+    client._transact = lambda command: (sent.append(type(command).__name__), transact(command))[1]
     info = client.connect()
     assert (info.concentration_mg_ml, info.concentration_source) == (10.0, "configured")
     result = client.cycle(20.0)
     assert result.ok and (result.rate_ml_h, rig.pump.rate_set_ml_h) == (120.0, 120.0)
-    with pytest.raises(PumpProtocolError, match="ALARM_ACK.*UNKNOWN_COMMAND"):
-        client.acknowledge_alarms()
-    assert client.cycle(20.0).ok                                  # the refusal changed nothing
+    # no extension is sent to it: the host-loss alarm is acknowledged as on a real GH,
+    # by taking remote control again, then ALARM
+    before = len(sent)
+    assert isinstance(client.acknowledge_alarms(), a.AlarmReply)
+    assert sent[before:] == ["RemoteCtrl", "AlarmQuery"]
+    assert "ConcentrationQuery" not in sent and "AlarmAck" not in sent
+    assert client.cycle(20.0).ok
+    client.close()
+
+
+def test_client_refuses_a_pump_whose_syringe_is_not_the_one_configured(make_rig):
+    rig = make_rig(PumpConfig(syringe_ml=20))
+    client = AsenaPumpClient(str(rig.path), concentration_mg_ml=10.0, syringe_ml=50)
+    with pytest.raises(PumpProtocolError, match="20 ml syringe.*not the 50 ml configured"):
+        client.connect()
+    client.close()
+    client = AsenaPumpClient(str(rig.path), concentration_mg_ml=10.0, syringe_ml=20)
+    assert client.connect().syringe.size_ml == 20
     client.close()
 
 

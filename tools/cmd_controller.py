@@ -1,20 +1,29 @@
-"""`hil controller`: the closed loop (the device under test), given the rig's endpoints.
+"""`hil controller`: the closed loop (the device under test), in front of the rig's devices
+or of real ones.
 
     hil controller --endpoints run/endpoints.json --algorithm amcnfc [--pump can|serial]
                    [--target 50] [--seed N] [--setting KEY=VALUE ...] [--log FILE]
                    [--state FILE] [--resume-rate MG_MIN] [--wait-endpoints SECONDS]
+    hil controller --bis /dev/ttyUSB0 [--bis-mode binary|ascii] --pump-serial /dev/ttyUSB1
+                   --concentration 10 [--syringe 50] --algorithm pid ...
+    hil controller --bis /dev/ttyUSB0 --can '{"interface": "socketcan", "channel": "can0"}'
+                   [--node-id 16] [--eds FILE] [--sync-producer] --algorithm amcnfc ...
 
 Everything is checked before anything starts (one error line, exit 2): the
 algorithm and its settings, the supervisor's (`--setting supervisor.hold_s=20`)
-and loop's (`--setting loop.rig_gone_after_s=60`) settings, the endpoints file
-(waited for: the rig writes it once its ports are open) and the fields the
-chosen pump needs. The controller reads the drug concentration from the pump,
-never from the endpoints file. It joins the rig's clock (the endpoints file's
-`clock`, protocol/spec/clock.md: lockstep or realtime, the rig says which) and
-keeps every timer on it; without one it keeps its own monotonic clock, as in
-front of real devices. Ends with exit 0 on SIGINT/SIGTERM or when the
-rig has gone (controller/loop.py), 1 when a device cannot be brought up or
-the loop fails.
+and loop's (`--setting loop.rig_gone_after_s=60`) settings, the devices (the
+endpoints file, waited for: the rig writes it once its ports are open; or the
+device options, which need no file and win over it: a serial port must be a
+character device or a pyserial URL, the CAN configuration JSON with an
+interface python-can accepts). The configuration is read once, at start.
+The drug concentration (and the syringe size) come from `--concentration`
+(`--syringe`) when given, as a real pump cannot tell them; a pump that reports
+other values is refused; without them the pump is asked (the emulated one
+answers). With the rig's endpoints the controller joins the rig's clock
+(lockstep or realtime, protocol/spec/clock.md) and keeps every timer on it;
+without one it keeps its own monotonic clock, as in front of real devices.
+Ends with exit 0 on SIGINT/SIGTERM or when the rig has gone
+(controller/loop.py), 1 when a device cannot be brought up or the loop fails.
 """
 from __future__ import annotations
 
@@ -23,6 +32,7 @@ import dataclasses
 import json
 import math
 import os
+import stat
 import sys
 import time
 
@@ -32,6 +42,7 @@ from controller.state_file import StateFile
 from controller.supervisor import Supervisor, SupervisorSettings, supervisor_settings_fields
 from protocol import pump_profile
 from protocol.clock import ClockError, join_clock
+from protocol.links import LinkError
 from tools.usage import UsageError
 
 PUMPS = ("can", "serial")
@@ -41,9 +52,27 @@ DEFAULT_WAIT_ENDPOINTS_S = 30.0
 
 def register(subparsers) -> None:
     parser = subparsers.add_parser(
-        "controller", help="run a controller (AMCNFC, PID, event-PID) against the rig's devices")
-    parser.add_argument("--endpoints", required=True, metavar="FILE",
-                        help="the endpoints JSON the rig writes (hil rig --endpoints FILE)")
+        "controller", help="run a controller (AMCNFC, PID, event-PID) against the rig's devices or real ones")
+    parser.add_argument("--endpoints", metavar="FILE",
+                        help="the endpoints JSON the rig writes (hil rig --endpoints FILE); or give the "
+                             "devices: --bis and --pump-serial or --can (these win over the file)")
+    parser.add_argument("--bis", metavar="PORT", help="the BIS monitor's serial port (path or pyserial URL)")
+    parser.add_argument("--bis-mode", choices=BIS_MODES, help="the monitor's serial mode (default binary)")
+    parser.add_argument("--pump-serial", metavar="PORT", help="an Alaris Asena pump's serial port")
+    parser.add_argument("--can", metavar="JSON",
+                        help='a CANopen pump\'s bus, as a python-can configuration, e.g. '
+                             '\'{"interface": "socketcan", "channel": "can0"}\'')
+    parser.add_argument("--node-id", type=int, metavar="N",
+                        help=f"the CANopen pump's node id (default {pump_profile.DEFAULT_NODE_ID})")
+    parser.add_argument("--eds", metavar="FILE", help="the CANopen pump's EDS (default the project's)")
+    parser.add_argument("--concentration", type=float, metavar="MG_ML",
+                        help="the drug concentration in the syringe (a real pump cannot tell it; "
+                             "without it the pump is asked, which only the emulated one answers)")
+    parser.add_argument("--syringe", type=float, metavar="ML",
+                        help="the syringe size: the pump must report the same")
+    parser.add_argument("--sync-producer", action="store_true",
+                        help="CANopen: produce the SYNC (period from the pump's 0x1006, default 1 s), "
+                             "when no other node does")
     parser.add_argument("--algorithm", required=True, metavar="NAME",
                         help=f"one of {', '.join(ALGORITHMS)}")
     parser.add_argument("--pump", choices=PUMPS,
@@ -119,13 +148,13 @@ def wait_for_endpoints(path: str, wait_s: float) -> dict:
     return endpoints
 
 
-def check_endpoints(endpoints: dict, pump: str | None, path: str) -> dict:
+def check_endpoints(endpoints: dict, pump: str | None, path: str, need_bis: bool = True) -> dict:
     """The fields the controller uses, checked; returns them with defaults filled in."""
     def bad(field, message):
         raise UsageError(f"--endpoints {path}: field {field!r} {message}")
 
     bis = endpoints.get("bis")
-    if not isinstance(bis, str) or not bis:
+    if need_bis and (not isinstance(bis, str) or not bis):
         bad("bis", f"must name the BIS monitor's port, got {bis!r}")
     mode = endpoints.get("bis_mode", "binary")
     if mode not in BIS_MODES:
@@ -158,6 +187,87 @@ def check_endpoints(endpoints: dict, pump: str | None, path: str) -> dict:
     return out
 
 
+def _serial_port(option: str, port: str) -> str:
+    """A serial device path (a character device) or a pyserial URL, else a usage error."""
+    if "://" in port:
+        return port
+    try:
+        mode = os.stat(port).st_mode
+    except OSError as error:
+        raise UsageError(f"{option}: {port}: {error.strerror or error}") from None
+    if not stat.S_ISCHR(mode):
+        raise UsageError(f"{option}: {port} is not a serial device")
+    return port
+
+
+def _positive(option: str, value: float | None, high: float) -> float | None:
+    if value is not None and not (math.isfinite(value) and 0 < value <= high):
+        raise UsageError(f"{option} must be a number > 0 and <= {high:g}, got {value}")
+    return value
+
+
+def device_config(args) -> dict:
+    """What to connect to, checked (no device opened): the endpoints file (a rig), then the
+    device options over it (real devices need no file)."""
+    given = {"--bis": args.bis, "--pump-serial": args.pump_serial, "--can": args.can}
+    if args.endpoints is None and args.bis is None:
+        raise UsageError("give --endpoints FILE (a rig) or the devices: --bis PORT and "
+                         "--pump-serial PORT or --can JSON")
+    if args.pump_serial is not None and args.can is not None:
+        raise UsageError("--pump-serial and --can: give one pump")
+    pump = args.pump
+    if args.pump_serial is not None or args.can is not None:
+        chosen = "serial" if args.pump_serial is not None else "can"
+        if pump is not None and pump != chosen:
+            raise UsageError(f"--pump {pump} contradicts {'--pump-serial' if chosen == 'serial' else '--can'}")
+        pump = chosen
+    if args.endpoints is not None:
+        config = check_endpoints(wait_for_endpoints(args.endpoints, args.wait_endpoints), pump, args.endpoints,
+                                 need_bis=args.bis is None)
+    else:
+        if pump is None:
+            raise UsageError("--bis without a pump: give --pump-serial PORT or --can JSON")
+        config = {"pump": pump, "clock": None, "bis_mode": "binary"}
+    if args.bis is not None:
+        config["bis"] = _serial_port("--bis", args.bis)
+    if args.bis_mode is not None:
+        config["bis_mode"] = args.bis_mode
+    if config["pump"] == "serial":
+        if args.pump_serial is not None:
+            config["pump_serial"] = _serial_port("--pump-serial", args.pump_serial)
+        if "pump_serial" not in config:
+            raise UsageError("--pump serial: give --pump-serial PORT")
+    else:
+        if args.can is not None:
+            try:
+                can_config = json.loads(args.can)
+            except ValueError as error:
+                raise UsageError(f"--can: not JSON ({error}); e.g. "
+                                 '\'{"interface": "socketcan", "channel": "can0"}\'') from None
+            if not isinstance(can_config, dict) or not isinstance(can_config.get("interface"), str):
+                raise UsageError(f"--can: must be a JSON object with \"interface\", got {args.can}")
+            config["can"] = can_config
+        if "can" not in config:
+            raise UsageError("--pump can: give --can JSON")
+        config.setdefault("pump_node_id", pump_profile.DEFAULT_NODE_ID)
+        config.setdefault("pump_eds", str(pump_profile.EDS_PATH))
+        if args.node_id is not None:
+            if not 1 <= args.node_id <= 127:
+                raise UsageError(f"--node-id must be 1..127, got {args.node_id}")
+            config["pump_node_id"] = args.node_id
+        if args.eds is not None:
+            if not os.path.isfile(args.eds):
+                raise UsageError(f"--eds: {args.eds} is not a file")
+            config["pump_eds"] = args.eds
+    if args.sync_producer and config["pump"] != "can":
+        raise UsageError("--sync-producer is for a CANopen pump (--can)")
+    config["concentration_mg_ml"] = _positive("--concentration", args.concentration, 100.0)
+    config["syringe_ml"] = _positive("--syringe", args.syringe, 100.0)
+    config["sync_producer"] = args.sync_producer
+    config["from_options"] = [option for option, value in given.items() if value is not None]
+    return config
+
+
 # --- running ---------------------------------------------------------------------------
 
 def _open_clients(config: dict, clock):
@@ -168,10 +278,19 @@ def _open_clients(config: dict, clock):
     try:
         if config["pump"] == "can":
             from controller.pump_can_client import CanopenPumpClient
-            pump = CanopenPumpClient(config["can"], config["pump_node_id"], config["pump_eds"], clock=clock)
+            try:
+                pump = CanopenPumpClient(config["can"], config["pump_node_id"], config["pump_eds"], clock=clock,
+                                         concentration_mg_ml=config["concentration_mg_ml"],
+                                         syringe_ml=config["syringe_ml"], sync_producer=config["sync_producer"])
+            except LinkError as error:        # the configuration python-can refused
+                if "--can" in config["from_options"]:
+                    raise UsageError(f"--can: {error}") from None
+                raise
         else:
             from controller.pump_serial_client import AsenaPumpClient
-            pump = AsenaPumpClient(config["pump_serial"], clock=clock)
+            pump = AsenaPumpClient(config["pump_serial"], clock=clock,
+                                   concentration_mg_ml=config["concentration_mg_ml"],
+                                   syringe_ml=config["syringe_ml"])
     except BaseException:
         bis.close()
         raise
@@ -200,8 +319,7 @@ def run(args) -> int:
         state_file = StateFile(args.state, every_s=settings.state_every_s, max_age_s=settings.state_max_age_s)
     if not (math.isfinite(args.wait_endpoints) and args.wait_endpoints >= 0):
         raise UsageError(f"--wait-endpoints must be a number of seconds >= 0, got {args.wait_endpoints}")
-    config = check_endpoints(wait_for_endpoints(args.endpoints, args.wait_endpoints), args.pump,
-                             args.endpoints)
+    config = device_config(args)
     supervisor = Supervisor(supervisor_settings, bis_mode=config["bis_mode"])
     try:
         log = ControlLog(args.log)
@@ -216,6 +334,9 @@ def run(args) -> int:
             return 1
         try:
             bis, pump = _open_clients(config, clock)
+        except UsageError:
+            clock.close()
+            raise
         except Exception as error:   # a port or bus that cannot be opened: one line, exit 1
             log.write("error", None, error=f"opening the devices: {error}")
             print(f"hil controller: error: cannot open the devices: {error}", file=sys.stderr)
