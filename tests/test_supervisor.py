@@ -1,6 +1,7 @@
 """The safety supervisor's rules, one by one, with hand-made sample sequences."""
 from __future__ import annotations
 
+import json
 import math
 
 import pytest
@@ -309,3 +310,215 @@ def test_fallback_must_not_come_before_hold():
 def test_settings_fields_lists_the_names():
     assert {"hold_s", "fallback_after_s", "min_sqi_pct", "pump_silent_after_s"} <= set(
         supervisor_settings_fields())
+
+
+# -- freshness (rule 1, issue 13) -------------------------------------------------------------
+
+def arrived(t_s, arrival_t_s, **kw):
+    from dataclasses import replace
+    return replace(good(t_s, **kw), arrival_t_s=arrival_t_s)
+
+
+@pytest.mark.parametrize("mode, limit", [("binary", 5.0), ("ascii", 10.0)])
+def test_a_sample_exactly_max_sample_age_s_old_is_fed_a_moment_older_is_not(mode, limit):
+    sup = Supervisor(bis_mode=mode)
+    assert sup.max_sample_age_s == limit
+    check = sup.check_samples([arrived(1, arrival_t_s=100.0)], 100.0 + limit)[0]
+    assert check.fed and check.age_s == limit
+    check = sup.check_samples([arrived(2, arrival_t_s=200.0)], 200.0 + limit + 0.001)[0]
+    assert not check.fed and check.reasons == ("stale",)
+
+
+def test_a_backlog_is_judged_by_its_own_stamps_against_the_newest():
+    # four frames read at once (the line stalled): the oldest are 7 and 6 s behind
+    sup = Supervisor()
+    batch = [arrived(t, arrival_t_s=50.0) for t in (43, 44, 47, 50)]
+    checks = sup.check_samples(batch, 50.0)
+    assert [c.fed for c in checks] == [False, False, True, True]
+    assert [c.age_s for c in checks] == [7.0, 6.0, 3.0, 0.0]
+
+
+def test_a_repeated_stamp_or_sequence_is_not_fed_and_raises_bis_stale():
+    sup = Supervisor()
+    assert sup.check_sample(good(10, source_seq=7), 10).fed
+    check = sup.check_sample(good(10, source_seq=7), 11)          # the same frame again
+    assert not check.fed and "repeated" in check.reasons
+    assert "repeated" in sup.check_sample(good(12, source_seq=7), 12).reasons   # the sequence alone
+    d = sup.decide(12)
+    assert [(a.name, a.priority, a.state) for a in d.operator_alarms] == [("bis_stale", "medium", "raised")]
+    assert sup.check_sample(good(13, source_seq=8), 13).fed
+    assert [(a.name, a.state) for a in sup.decide(13, 5.0).operator_alarms] == [("bis_stale", "cleared")]
+
+
+def test_frozen_values_for_frozen_after_s_are_not_fed_and_a_change_in_emg_unfreezes():
+    sup = Supervisor(SupervisorSettings(frozen_after_s=30))
+    fed = {t: sup.check_sample(good(t, bis=55.0, emg_db=30.0), t).fed for t in range(0, 35)}
+    assert all(fed[t] for t in range(30)) and not any(fed[t] for t in range(30, 35))
+    assert "frozen" in sup.check_sample(good(35, bis=55.0, emg_db=30.0), 35).reasons
+    assert sup.check_sample(good(36, bis=55.0, emg_db=30.1), 36).fed
+
+
+# -- the BIS-loss policy (rule 2, issue 13) -------------------------------------------------
+
+def test_a_loss_shorter_than_hold_s_changes_nothing():
+    sup = Supervisor(SupervisorSettings(hold_s=15))
+    for t in range(10):
+        feed_tick(sup, t, 20.0)
+    kinds = [idle_tick(sup, t).kind for t in range(10, 23)]       # last valid at 9: gap up to 13
+    assert set(kinds) == {"keep"}
+    d = feed_tick(sup, 23, 21.0)
+    assert (d.kind, d.rate_mg_min, d.changes, d.operator_alarms) == ("feed", 21.0, (), ())
+
+
+def test_the_fallback_rate_is_the_recent_mean_never_above_its_highest_nor_the_cap():
+    sup = Supervisor(SupervisorSettings(hold_s=5, fallback_after_s=10, fallback_lookback_s=60,
+                                        fallback_max_mg_min=10.0))
+    for t in range(0, 30):
+        feed_tick(sup, t, 4.0)
+    for t in range(30, 60):
+        feed_tick(sup, t, 6.0)                                      # last valid at 59
+    out = {t: idle_tick(sup, t) for t in range(60, 80)}
+    fallback = out[69]
+    assert fallback.kind == "fallback" and "fallback_started" in fallback.changes
+    assert fallback.rate_mg_min == pytest.approx(5.0, abs=0.05)      # mean of 4 and 6 over the minute
+    assert fallback.rate_mg_min <= 6.0
+    sup = Supervisor(SupervisorSettings(hold_s=5, fallback_after_s=10, fallback_max_mg_min=10.0))
+    for t in range(0, 60):
+        feed_tick(sup, t, 30.0)
+    assert [idle_tick(sup, t) for t in range(60, 70)][-1].rate_mg_min == 10.0   # the cap
+
+
+def test_a_return_during_fallback_waits_resume_after_s_of_valid_bis_then_starts_bumpless():
+    sup = Supervisor(SupervisorSettings(hold_s=5, fallback_after_s=10, resume_after_s=15,
+                                        fallback_max_mg_min=8.0))
+    checks = {}
+    for t in range(0, 10):
+        feed_tick(sup, t, 20.0)
+    for t in range(10, 30):
+        idle_tick(sup, t)                                            # fallback from 19
+    for t in range(30, 50):                                          # valid BIS back at 30
+        checks[t] = sup.check_sample(good(t), t)
+        d = delivered(sup, sup.decide(t, 25.0 if checks[t].fed else None, heard(t)))
+        if t == 30:
+            assert "bis_returned" in d.changes
+        if t < 45:
+            assert (d.kind, d.rate_mg_min, checks[t].reasons) == ("resuming", 8.0, ("resuming",)), t
+    assert checks[45].fed and checks[45].start_from_mg_min == 8.0    # bumpless from the fallback rate
+    assert all(checks[t].fed and checks[t].start_from_mg_min is None for t in range(46, 50))
+
+
+def test_manual_control_at_manual_after_s_keeps_the_rate_and_a_return_resumes_after_resume_after_s():
+    sup = Supervisor(SupervisorSettings(hold_s=5, fallback_after_s=10, manual_after_s=30, resume_after_s=5,
+                                        fallback_max_mg_min=8.0))
+    for t in range(0, 10):
+        feed_tick(sup, t, 20.0)                                      # last valid at 9
+    out = {t: idle_tick(sup, t) for t in range(10, 60)}
+    assert out[38].kind == "fallback" and out[39].kind == "manual"  # 9 + 30
+    assert "manual_started" in out[39].changes
+    raised = [(a.name, a.priority) for t in out for a in out[t].operator_alarms if a.state == "raised"]
+    assert raised == [("bis_lost", "high"), ("manual_control", "high")]
+    assert all(out[t].rate_mg_min == 8.0 for t in range(39, 60))    # no new rate: the last one kept
+    fed = {}
+    for t in range(60, 70):
+        check = sup.check_sample(good(t), t)
+        d = delivered(sup, sup.decide(t, 12.0 if check.fed else None, heard(t)))
+        fed[t] = (check.fed, check.start_from_mg_min, d.kind, d.rate_mg_min)
+    assert [fed[t][2] for t in range(60, 65)] == ["resuming"] * 5
+    assert fed[65][:2] == (True, 8.0)                                 # bumpless from the kept rate
+    cleared = [a.name for a in sup.decide(70, 12.0).operator_alarms if a.state == "cleared"]
+    assert fed[65][2] == "feed" and "manual_control" not in sup.active_alarms and cleared == []
+
+
+def test_a_return_that_does_not_last_goes_back_to_the_fallback():
+    sup = Supervisor(SupervisorSettings(hold_s=5, fallback_after_s=10, resume_after_s=15,
+                                        fallback_max_mg_min=8.0))
+    for t in range(0, 10):
+        feed_tick(sup, t, 20.0)
+    for t in range(10, 30):
+        idle_tick(sup, t)
+    for t in range(30, 33):
+        sup.check_sample(good(t), t)
+        idle_tick(sup, t)                                            # resuming
+    out = [idle_tick(sup, t) for t in range(33, 45)]
+    assert out[-1].kind == "fallback" and out[-1].rate_mg_min == 8.0
+    assert any("bis_lost_again" in d.changes for d in out)
+
+
+# -- start and restart (issue 13) ---------------------------------------------------------------
+
+def test_a_start_on_an_infusing_pump_keeps_its_rate_and_starts_the_algorithm_from_it():
+    sup = Supervisor()
+    sup.start(0.0, pump_rate_mg_min=26.0, pump_infusing=True)
+    d = sup.decide(0.0)
+    assert (d.kind, d.rate_mg_min) == ("wait_bis", 26.0)
+    assert sup.check_sample(good(1), 1).start_from_mg_min == 26.0
+    assert sup.check_sample(good(2), 2).start_from_mg_min is None
+
+
+def test_a_start_on_an_idle_pump_is_a_new_anaesthetic():
+    sup = Supervisor()
+    sup.start(0.0)
+    assert sup.decide(0.0).rate_mg_min == 0.0
+    assert sup.check_sample(good(1), 1).start_from_mg_min is None
+
+
+def test_a_pump_that_stopped_itself_with_no_rate_known_is_left_to_a_person():
+    sup = Supervisor()
+    sup.start(0.0, pump_stopped_by_alarm=True)
+    d = sup.decide(0.0, None, heard(0, alarms={"comms_lost"}))
+    assert d.rate_mg_min == 0.0 and d.conditions == ("manual", "alarm_cap")
+    assert ("manual_control", "high", "raised") in [(a.name, a.priority, a.state) for a in d.operator_alarms]
+    for t in range(1, 400):                                          # BIS, however long: no guess
+        check = sup.check_sample(good(t), t)
+        assert not check.fed and check.reasons == ("manual",)
+        assert idle_tick(sup, t).rate_mg_min == 0.0
+
+
+def test_a_stopped_pump_is_restarted_at_the_resume_rate_once_it_takes_it():
+    sup = Supervisor()
+    sup.start(0.0, pump_stopped_by_alarm=True, resume_rate_mg_min=12.0)
+    d = delivered(sup, sup.decide(0.0, None, heard(0, alarms={"comms_lost"})))
+    assert (d.kind, d.rate_mg_min) == ("alarm_cap", 0.0)              # the alarm first (acknowledged)
+    assert ("infusion_restarted", "medium") in [(a.name, a.priority) for a in d.operator_alarms]
+    assert not sup.check_sample(good(1), 1).fed                      # restarting: not yet the algorithm's
+    d = delivered(sup, sup.decide(1.0, None, heard(1)))
+    assert (d.kind, d.rate_mg_min) == ("restarting", 12.0)
+    check = sup.check_sample(good(2), 2)
+    assert check.fed and check.start_from_mg_min == 12.0
+
+
+def test_every_rate_is_capped_at_the_pumps_own_maximum():
+    sup = Supervisor()
+    notes = sup.start(0.0, pump_rate_max_mg_min=20.0)
+    assert any("20" in n for n in notes)
+    d = feed_tick(sup, 1, 45.0)
+    assert (d.kind, d.rate_mg_min) == ("bounded", 20.0)
+
+
+# -- state that survives the process (issue 13) ----------------------------------------------------
+
+def test_the_state_carries_the_loss_timers_and_the_delivered_rates_across_a_restart():
+    sup = Supervisor(SupervisorSettings(hold_s=5, fallback_after_s=10, fallback_max_mg_min=30.0))
+    for t in range(0, 20):
+        feed_tick(sup, t, 18.0)
+    idle_tick(sup, 20)
+    saved = json.loads(json.dumps(sup.state(20.0)))                  # through JSON, as the file
+    again = Supervisor(SupervisorSettings(hold_s=5, fallback_after_s=10, fallback_max_mg_min=30.0))
+    again.restore(saved, t_s=1000.0, elapsed_s=6.0)                  # a new clock, 6 s later
+    again.start(1000.0, pump_rate_mg_min=18.0, pump_infusing=True)
+    d = idle_tick(again, 1000.0)
+    assert d.kind == "hold"                                          # 7 s since the last valid sample
+    d = [idle_tick(again, 1000.0 + k) for k in range(1, 5)][-1]
+    assert d.kind == "fallback" and d.rate_mg_min == pytest.approx(18.0)
+
+
+@pytest.mark.parametrize("state", [None, {}, {"format": "x"}, {"format": "tiva-hil-supervisor-state", "version": 9},
+                                   {"format": "tiva-hil-supervisor-state", "version": 1, "bis_state": "ok",
+                                    "bis_rate_mg_min": "a lot", "rate_mg_min": 1, "delivered_mg_min": 1,
+                                    "delivered": []}])
+def test_a_state_that_is_not_one_is_refused_and_changes_nothing(state):
+    sup = Supervisor()
+    before = sup.state(0.0)
+    with pytest.raises(ValueError):
+        sup.restore(state, 0.0, 1.0)
+    assert sup.state(0.0) == before
