@@ -1,8 +1,9 @@
 """The fault study: `hil study faults --quick --jobs 2` end to end through the bus
 (rig and controller processes), its report, every expectation of the quick set
 passing, a BIS-loss fault on both pump faces with hold and fallback at the same
-times (issue 12), and a wrong expectation reported FAIL when the report is
-rebuilt from the records."""
+times (issue 12), a wrong expectation reported FAIL when the report is rebuilt
+from the records; the fault-free baselines and the patient in the 10 min after
+each fault, and the operator alarms."""
 import json
 import re
 import shutil
@@ -16,18 +17,22 @@ import pytest
 
 from emulators.faults import FAULT_KINDS
 from tools.cli import main
-from tools.fault_study import (CONTROLLERS, FAULTS_DIR, PATIENTS, QUICK_FAULTS, bis_loss_scenario,
+from tools.fault_study import (BASELINE_PREFIX, CONTROLLERS, FAULTS_DIR, PATIENTS, QUICK_FAULTS,
+                               baseline_scenarios, baseline_session, bis_loss_scenario,
                                build_fault_report, fault_scenario_files, fault_study_scenarios,
                                load_fault_scenario, study_session)
 from tools.faults_check import check_expectations
-from tools.records import read_trend
+from tools.records import TREND_COLUMNS, read_trend
 from tools.scenario import builtin_scenarios, load_scenario, parse_scenario, scenario_to_toml
 
 ROOT = Path(__file__).resolve().parents[1]
 LABELS = {"amcnfc": "AMCNFC", "pid": "PID", "event-pid": "event-PID"}
 # issue 12: every fault that silences the BIS monitor runs on both pump faces
-BIS_LOSS_FILES = {"bis-unplugged", "sensor-off", "lead-off", "bis-line-dead", "bis-monitor-killed"}
+BIS_LOSS_FILES = {"bis-unplugged", "sensor-off", "lead-off", "bis-line-dead", "bis-monitor-killed", "bis-stale",
+                  "bis-unplugged-long"}
 BIS_HEADING = "## BIS loss on both pump faces"
+PATIENT_TABLE = "Patient, 10 min from the fault's start"
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
 def hil(*args, timeout=300):
@@ -145,6 +150,141 @@ def test_bad_input_is_refused_with_one_line_before_anything_runs(tmp_path, capsy
     assert main(["study", "faults", "--scenarios", str(folder), "--out", str(tmp_path / "s")]) == 2
     assert "sensor-off-serial" in capsys.readouterr().err
     assert not (tmp_path / "s").exists()
+    # a fault file named like the study's fault-free baselines
+    (folder / "sensor-off-serial.toml").unlink()
+    (folder / "baseline-x.toml").write_text(text.replace('name = "sensor-off"', 'name = "baseline-x"'))
+    assert main(["study", "faults", "--scenarios", str(folder), "--out", str(tmp_path / "s")]) == 2
+    assert "baseline-x.toml" in capsys.readouterr().err
+    assert not (tmp_path / "s").exists()
+
+
+# --- the fault-free baselines (no sessions) ----------------------------------------------
+
+def _fault_free(scenario):
+    """What a session runs without its fault, in the test's own terms: the scenario as
+    written (scenario.toml) but for its name, description and events."""
+    return scenario_to_toml(replace(scenario, name="x", description="", events=()))
+
+
+@pytest.mark.parametrize("quick", [True, False])
+def test_one_baseline_per_distinct_fault_free_session(quick):
+    scenarios = fault_study_scenarios(quick=quick)
+    baselines = baseline_scenarios(scenarios)
+    distinct = {_fault_free(s) for s in scenarios}
+    assert len(baselines) == len(distinct) < len(scenarios)
+    assert {_fault_free(b) for b in baselines} == distinct
+    names = [b.name for b in baselines]
+    assert len(set(names)) == len(names) and not set(names) & {s.name for s in scenarios}
+    for b in baselines:
+        assert b.name.startswith(BASELINE_PREFIX) and b.events == ()
+        assert b.name.endswith(f"-{b.pump.face}-{b.algorithm.name}-p{b.patient.table:02d}")
+        # the same Scenario as its fault sessions', seeds and all, without the events
+        twins = [s for s in scenarios if _fault_free(s) == _fault_free(b)]
+        assert all(replace(s, name=b.name, description=b.description, events=()) == b for s in twins)
+        assert parse_scenario(scenario_to_toml(b)) == b
+    if quick:
+        # the quick study's faults share one timeline: one baseline per controller and pump face
+        faces = {s.pump.face for s in scenarios}
+        assert len(baselines) == len(CONTROLLERS) * len(faces) * len({s.patient.table for s in scenarios})
+    assert baseline_scenarios(scenarios) == baselines           # the same study, the same baselines
+
+
+# --- the patient's window, on a synthetic record ---------------------------------------------
+
+def _synthetic_trend(duration_s: int, phase_shift: float, level: float) -> dict:
+    t = np.arange(duration_s, dtype=float)
+    bis = np.round(level + 14.0 * np.sin(2 * np.pi * (t + phase_shift) / 97.0), 1)
+    bis[455], bis[456] = 40.0, 60.0                                # the band's edges are inside
+    rate = np.round(20.0 + 9.0 * np.cos(t / 50.0 + phase_shift), 3)
+    return {"t_s": t, "bis_true": bis, "rate_mg_min": rate}
+
+
+def _write_session(study_dir: Path, scenario, trend: dict) -> Path:
+    folder = study_dir / "sessions" / scenario.name
+    folder.mkdir(parents=True)
+    (folder / "scenario.toml").write_text(scenario_to_toml(scenario))
+    columns = list(TREND_COLUMNS)
+    lines = [",".join(columns)]
+    for i in range(len(trend["t_s"])):
+        row = {"t_s": f"{trend['t_s'][i]:g}", "bis_true": f"{trend['bis_true'][i]:g}",
+               "bis_measured": "" if 450 <= i < 480 else f"{trend['bis_true'][i]:g}",
+               "rate_mg_min": f"{trend['rate_mg_min'][i]:g}",
+               "rate_cmd_mg_min": f"{trend['rate_mg_min'][i]:g}", "phase": scenario.phase_at(i)}
+        lines.append(",".join(row.get(c, "0" if c not in ("alarms",) else "") for c in columns))
+    (folder / "trend.csv").write_text("\n".join(lines) + "\n")
+    events = [{"kind": "fault_start", "id": f"e{i}", "fault": e.kind, "t_s": e.t_s}
+              for i, e in enumerate(scenario.events)]
+    events += [{"kind": "fault_end", "id": f"e{i}", "fault": e.kind, "t_s": e.end_s}
+               for i, e in enumerate(scenario.events) if e.end_s is not None]
+    events += [{"kind": "rig_end", "t_s": scenario.duration_s},
+               {"kind": "session_end", "status": "completed", "problems": []}]
+    (folder / "events.jsonl").write_text("".join(json.dumps(e) + "\n" for e in events))
+    (folder / "controller.jsonl").write_text(json.dumps({"kind": "controller_start", "t_s": 0.0}) + "\n")
+    return folder
+
+
+def _expected(trend: dict, start: float, end: float) -> dict:
+    """The window's numbers as the issue defines them, computed here from the arrays."""
+    rows = (trend["t_s"] >= start) & (trend["t_s"] < end)
+    bis, rate = trend["bis_true"][rows], trend["rate_mg_min"][rows]
+    return {"outside": int(np.sum((bis < 40) | (bis > 60))), "nadir": float(bis.min()),
+            "peak": float(bis.max()), "drug": float(rate.sum() / 60.0)}    # 1 s rows, mg/min
+
+
+def test_the_patient_window_numbers_are_the_trends(tmp_path):
+    study_dir = tmp_path / "study"
+    # occlusion in a session long enough for the whole 600 s; sensor-off as the files are (570 s)
+    long = replace(load_fault_scenario(FAULTS_DIR / "occlusion.toml"), maintenance_s=900.0)
+    cases = {"occlusion": (study_session(long, "occlusion", "amcnfc", 13), 450.0, 1050.0),
+             "sensor-off": (study_session(load_fault_scenario(FAULTS_DIR / "sensor-off.toml"),
+                                          "sensor-off", "pid", 9), 450.0, 570.0),
+             "can-frame-loss": (study_session(load_fault_scenario(FAULTS_DIR / "can-frame-loss.toml"),
+                                              "can-frame-loss", "event-pid", 9), 450.0, 570.0)}
+    expected = {}
+    for fault, (scenario, start, end) in cases.items():
+        with_fault = _synthetic_trend(int(scenario.duration_s), 0.0, 50.0)
+        _write_session(study_dir, scenario, with_fault)
+        numbers = {"with": _expected(with_fault, start, end)}
+        if fault != "can-frame-loss":   # no baseline in the study for event-PID on patient 9
+            without = _synthetic_trend(int(scenario.duration_s), 11.0, 47.0)
+            _write_session(study_dir, baseline_session(scenario), without)
+            numbers["without"] = _expected(without, start, end)
+        expected[fault] = numbers
+    assert expected["occlusion"]["with"]["outside"] > 0 and expected["occlusion"]["without"]["outside"] > 0
+    report = build_fault_report(study_dir).read_text()
+    # the baselines are not faults
+    assert "3 sessions: 3 faults" in report and "2 fault-free baseline sessions" in report
+    assert f"## {BASELINE_PREFIX}" not in report
+    for fault, (scenario, start, end) in cases.items():
+        rows = tables(report, f"## {fault}")[PATIENT_TABLE]
+        assert rows[0][:8] == ["controller", "patient", "window s", "outside 40-60 s", "BIS nadir",
+                               "BIS peak", "drug mg", "drug without the fault mg"]
+        assert len(rows) == 2
+        row = dict(zip(rows[0], rows[1]))
+        assert row["window s"] == f"{start:g}–{end:g}"
+        got, want = expected[fault]["with"], expected[fault].get("without")
+        assert int(row["outside 40-60 s"]) == got["outside"]
+        assert float(row["BIS nadir"]) == pytest.approx(got["nadir"], abs=0.05)
+        assert float(row["BIS peak"]) == pytest.approx(got["peak"], abs=0.05)
+        assert float(row["drug mg"]) == pytest.approx(got["drug"], abs=0.05)
+        if want is None:
+            assert row["drug without the fault mg"] == "no baseline"
+            continue
+        assert float(row["drug without the fault mg"]) == pytest.approx(want["drug"], abs=0.05)
+        assert float(row["Δ drug mg"]) == pytest.approx(got["drug"] - want["drug"], abs=0.06)
+        assert int(row["outside 40-60 without the fault s"]) == want["outside"]
+    section = report[report.index("## occlusion"):report.index("## sensor-off")]
+    assert "the 600 s from the fault's start" in section and "so the window is" not in section
+    section = report[report.index("## sensor-off"):]
+    assert "the session ends 120 s after the fault's start, so the window is 120 s of the 600 s" in section
+    # one figure per fault with a baseline, linked from the report
+    for fault in ("occlusion", "sensor-off"):
+        png = study_dir / "figures" / f"fault-{fault}.png"
+        assert png.read_bytes().startswith(PNG_SIGNATURE)
+        assert f"![{fault}: the patient's BIS with and without the fault](figures/fault-{fault}.png)" in report
+    assert not (study_dir / "figures" / "fault-can-frame-loss.png").exists()
+    # no alarm records: the section says so
+    assert "**No operator alarms** in any of the 5 sessions" in report
 
 
 # --- the quick study through the bus -----------------------------------------------------
@@ -162,10 +302,13 @@ def test_every_session_ran_and_has_its_rows_in_the_report(study):
     scenarios = fault_study_scenarios(quick=True)
     info = json.loads((out / "study.json").read_text())
     assert info["study"] == "faults" and info["quick"] is True and info["jobs"] == 2
-    assert {s["name"]: s["status"] for s in info["sessions"]} == {s.name: "completed" for s in scenarios}
+    baselines = baseline_scenarios(scenarios)
+    assert {s["name"]: s["status"] for s in info["sessions"]} == {
+        s.name: "completed" for s in scenarios + baselines}
     report = (out / "report.md").read_text()
-    assert not (out / "figures").exists()
     faults = list(QUICK_FAULTS) + [f"{f}-serial" for f in QUICK_FAULTS if f in BIS_LOSS_FILES]
+    # the paper study's figures are gone; one figure per fault
+    assert sorted(p.name for p in (out / "figures").iterdir()) == sorted(f"fault-{f}.png" for f in faults)
     for fault in faults:
         found = tables(report, f"## {fault}")
         observed, checked = found["Observed"], found["Checked"]
@@ -173,7 +316,7 @@ def test_every_session_ran_and_has_its_rows_in_the_report(study):
         assert len(runs) == len(CONTROLLERS)
         assert [r[:2] for r in observed[1:]] == [[LABELS[s.algorithm.name], "13"] for s in runs]
         assert [r[:2] for r in checked[1:]] == [[LABELS[s.algorithm.name], "13"] for s in runs]
-    assert f"study faults: {len(scenarios)} sessions" in proc.stdout
+    assert f"study faults: {len(scenarios)} sessions (and {len(baselines)} fault-free baselines)" in proc.stdout
 
 
 def test_every_expectation_of_the_quick_set_passes(study):
@@ -207,6 +350,103 @@ def test_the_reported_numbers_are_the_records(study):
         assert row[3] == f"{raised - 450:g}"
         # the pump stops once the pressure passes its threshold
         assert np.all(trend["rate_mg_min"][(t >= raised + 1) & (t < 480)] == 0)
+
+
+def test_the_patient_tables_are_the_records_and_the_baseline_is_the_session_without_its_fault(study):
+    out, _ = study
+    report = (out / "report.md").read_text()
+    sessions = out / "sessions"
+    by_name = {s.name: s for s in fault_study_scenarios(quick=True)}
+    baselines = {_fault_free(b): b.name for b in baseline_scenarios(list(by_name.values()))}
+    for name, scenario in by_name.items():
+        baseline = baselines[_fault_free(scenario)]
+        with_fault, without = read_trend(sessions / name / "trend.csv"), read_trend(sessions / baseline / "trend.csv")
+        t0 = scenario.events[0].t_s
+        # lockstep and seeded: before the fault the two sessions are the same, row for row
+        before = with_fault["t_s"] < t0
+        for column, values in with_fault.items():
+            assert np.array_equal(values[before], without[column][before],
+                                  equal_nan=values.dtype.kind == "f"), (name, column)
+        assert not np.array_equal(with_fault["rate_mg_min"], without["rate_mg_min"]) or \
+            not np.array_equal(with_fault["bis_measured"], without["bis_measured"], equal_nan=True), name
+    for fault in ("occlusion", "bis-unplugged-serial"):
+        rows = tables(report, f"## {fault}")[PATIENT_TABLE]
+        body = {r[0]: dict(zip(rows[0], r)) for r in rows[1:]}
+        for algorithm in CONTROLLERS:
+            scenario = by_name[f"{fault}-{algorithm}-p13"]
+            t0, end = scenario.events[0].t_s, scenario.duration_s        # 120 s: cut at the end
+            got = _expected(read_trend(sessions / scenario.name / "trend.csv"), t0, end)
+            want = _expected(read_trend(sessions / baselines[_fault_free(scenario)] / "trend.csv"), t0, end)
+            row = body[LABELS[algorithm]]
+            assert row["window s"] == f"{t0:g}–{end:g}"
+            assert int(row["outside 40-60 s"]) == got["outside"]
+            assert row["BIS nadir"] == f"{got['nadir']:.1f}" and row["BIS peak"] == f"{got['peak']:.1f}"
+            assert float(row["drug mg"]) == pytest.approx(got["drug"], abs=0.05)
+            assert float(row["drug without the fault mg"]) == pytest.approx(want["drug"], abs=0.05)
+            assert int(row["outside 40-60 without the fault s"]) == want["outside"]
+        assert "so the window is 120 s of the 600 s" in report[report.index(f"## {fault}"):]
+    # the occlusion stops the pump for most of its 30 s: less drug than without it
+    occlusion = {r[0]: r for r in tables(report, "## occlusion")[PATIENT_TABLE][1:]}
+    assert all(float(occlusion[LABELS[a]][8]) < 0 for a in CONTROLLERS)
+    png = out / "figures" / "fault-occlusion.png"
+    assert png.read_bytes().startswith(PNG_SIGNATURE)
+    assert "(`occlusion-amcnfc-p13` and `" in report       # the representative session
+
+
+def _raised(log: Path) -> list[tuple[str, str]]:
+    """(name, priority) of each raise of an alarm not already active, read here line by line."""
+    active, raised = set(), []
+    text = log.read_text()
+    for line in text.splitlines(keepends=True):
+        if not line.endswith("\n"):
+            break
+        record = json.loads(line)
+        if record.get("kind") != "alarm":
+            continue
+        if record["state"] == "raised" and record["name"] not in active:
+            active.add(record["name"])
+            raised.append((record["name"], record["priority"]))
+        elif record["state"] == "cleared":
+            active.discard(record["name"])
+    return raised
+
+
+def test_the_operator_alarms_are_counted_per_session_and_study_wide(study):
+    out, _ = study
+    report = (out / "report.md").read_text()
+    names = sorted(p.name for p in (out / "sessions").iterdir())
+    raised = {n: _raised(out / "sessions" / n / "controller.jsonl") for n in names}
+    if not any(raised.values()):       # a controller that writes no alarm records
+        assert f"**No operator alarms** in any of the {len(names)} sessions" in report
+        return
+    rows = table_rows(report, "## Operator alarms", "Alarms by session")
+    assert rows[0] == ["session", "high", "medium", "low", "raised", "still active at end"]
+    body = {r[0].removesuffix(" (baseline)"): dict(zip(rows[0], r)) for r in rows[1:]}
+    assert set(body) == set(names)
+    for name in names:
+        for priority in ("high", "medium", "low"):
+            assert int(body[name][priority]) == sum(p == priority for _, p in raised[name]), (name, priority)
+        assert body[name]["raised"] == (str(len(raised[name])) if raised[name] else "no operator alarms")
+        assert body[name]["session"].endswith(" (baseline)") == name.startswith(BASELINE_PREFIX)
+    rows = table_rows(report, "## Operator alarms", "Alarms study-wide")
+    wide = {r[0]: dict(zip(rows[0], r)) for r in rows[1:]}
+    every = {a for v in raised.values() for a, _ in v}
+    assert set(wide) == every
+    for alarm in every:
+        faults = sum(a == alarm for n, v in raised.items() if not n.startswith(BASELINE_PREFIX) for a, _ in v)
+        bases = sum(a == alarm for n, v in raised.items() if n.startswith(BASELINE_PREFIX) for a, _ in v)
+        assert (int(wide[alarm]["raised in fault sessions"]), int(wide[alarm]["raised in baselines"])) == (faults, bases)
+    # each session's own report lists its episodes
+    name = next(n for n in names if raised[n])
+    session_report = (out / "sessions" / name / "report.md").read_text()
+    assert "## Operator alarms" in session_report
+    assert sum(line.startswith(f"| {a} |") for line in session_report.splitlines()
+               for a in {a for a, _ in raised[name]}) == len(raised[name])
+
+
+def table_rows(report: str, heading: str, title: str) -> list[list[str]]:
+    """The rows of the table introduced by `title:` in the section `heading`."""
+    return tables(report, heading)[title]
 
 
 def controller_first(session: Path, event: str, after_s: float) -> float | None:

@@ -5,7 +5,8 @@ import struct
 import numpy as np
 import pytest
 
-from tools.plots import STRUYS_LABELS, plot_overlay, plot_session, plot_stimulation_profile
+from tools.plots import (STRUYS_LABELS, plot_fault_comparison, plot_overlay, plot_session,
+                         plot_stimulation_profile)
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
@@ -193,3 +194,38 @@ def test_plot_stimulation_profile_of_the_emulators_struys_profile(tmp_path):
     expected = np.interp(x, *np.array(STRUYS_POINTS, dtype=float).T)
     np.testing.assert_allclose(y, expected, atol=1e-9)
     assert sorted(t.get_text() for t in ax.texts) == list("ABCDEFGH")
+
+
+def test_plot_fault_comparison_draws_both_runs_the_fault_and_the_window(tmp_path):
+    with_fault = session_trend()
+    without = session_trend()
+    without["bis_true"] = without["bis_true"] - 3.0
+    without["rate_mg_min"] = without["rate_mg_min"] + 5.0
+    out = tmp_path / "fault.png"
+    fig = plot_fault_comparison(with_fault, without, out, fault_spans=[(300.0, 330.0)],
+                                window=(300.0, 599.0), title="occlusion")
+    width, height = png_size(out)
+    assert width > 600 and height > 400
+    ax_bis, ax_rate = fig.axes
+    assert fig.get_suptitle() == "occlusion"
+    assert legend_texts(ax_bis) == ["40-60 band", "target 50", "BIS (patient) without the fault",
+                                    "BIS (patient) with the fault", "fault"]
+    assert legend_texts(ax_rate) == ["delivered without the fault", "delivered with the fault"]
+    lines = {l.get_label(): l for l in ax_bis.get_lines()}
+    # the patient's BIS of each run, in seconds
+    np.testing.assert_allclose(lines["BIS (patient) with the fault"].get_ydata(), with_fault["bis_true"])
+    np.testing.assert_allclose(lines["BIS (patient) without the fault"].get_ydata(), without["bis_true"])
+    assert lines["BIS (patient) with the fault"].get_xdata()[-1] == 599.0
+    assert "(s)" in ax_rate.get_xlabel()
+    # the fault shaded on both panels, the window's edges marked on both
+    for ax in (ax_bis, ax_rate):
+        spans = [(p.get_x(), p.get_x() + p.get_width()) for p in ax.patches]
+        assert spans == ([(0, 1)] if ax is ax_bis else []) + [(300.0, 330.0)]   # the band, the fault
+        edges = [l.get_xdata()[0] for l in ax.get_lines() if l.get_linestyle() == ":"]
+        assert sorted(edges) == [300.0, 599.0]
+    # the axis starts 300 s before the fault
+    assert ax_rate.get_xlim() == (0.0, 599.0)
+    # without a baseline: the fault's run alone
+    fig = plot_fault_comparison(with_fault, None, tmp_path / "alone.png", fault_spans=[(400.0, 430.0)])
+    assert legend_texts(fig.axes[0])[2:] == ["BIS (patient) with the fault", "fault"]
+    assert fig.axes[1].get_xlim() == (100.0, 599.0)

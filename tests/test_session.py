@@ -10,9 +10,11 @@ import time
 import can
 import pytest
 
+from tools.cli import main
 from tools.inprocess import run_inprocess
-from tools.records import read_trend
-from tools.scenario import parse_scenario
+from tools.records import alarm_episodes, read_trend
+from tools.report import build_session_report
+from tools.scenario import parse_scenario, scenario_to_toml
 from tools.session import run_session
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
@@ -61,6 +63,17 @@ def test_a_short_session_leaves_a_complete_record(tmp_path, face, bis_mode):
     assert {"IAE", "MDPE", "MDAPE", "WOBBLE", "TV", "Q"} <= set(metrics["induction"])
     assert metrics["induction"]["Q"] == pytest.approx(trend["rate_mg_min"].sum() / 60, rel=1e-6)
     assert (out / "session.png").read_bytes()[:8] == PNG_SIGNATURE
+    # the session's report: its figures of merit and its operator alarms, one row per episode
+    report = (out / "report.md").read_text()
+    assert report.startswith(f"# Session {scenario.name}") and "- Status: completed" in report
+    assert "| induction |" in report and "](session.png)" in report
+    alarms = report[report.index("## Operator alarms"):]
+    episodes = alarm_episodes(out / "controller.jsonl")
+    if episodes:
+        rows = [line for line in alarms.splitlines() if line.startswith("| ") and not line.startswith("| alarm ")]
+        assert [r.split(" | ")[0][2:] for r in rows] == [e.name for e in episodes]
+    else:
+        assert "No operator alarms" in alarms
     if face == "can":
         frames = list(can.LogReader(str(out / "can.log")))
         ids = {m.arbitration_id for m in frames}
@@ -126,3 +139,47 @@ def test_hil_session_refuses_a_bad_scenario(tmp_path):
     out = subprocess.run([sys.executable, "-m", "tools.cli", "session", str(bad)],
                          capture_output=True, text=True, timeout=30)
     assert out.returncode == 2 and "pump.face" in out.stderr
+
+
+def _alarm(t_s, name, state, priority, text):
+    return json.dumps({"kind": "alarm", "name": name, "priority": priority, "state": state,
+                       "t_s": t_s, "wall_s": 1.7e9 + t_s, "text": text}) + "\n"
+
+
+def test_the_session_report_lists_each_operator_alarm_episode(tmp_path):
+    scenario = short_scenario("can", seconds=120)
+    folder = tmp_path / "session"
+    folder.mkdir()
+    (folder / "scenario.toml").write_text(scenario_to_toml(scenario))
+    (folder / "trend.csv").write_text("t_s,phase,bis_true,bis_measured,rate_mg_min\n"
+                                      + "".join(f"{t},induction,{90 - t / 4:g},{90 - t / 4:g},20\n"
+                                                for t in range(120)))
+    (folder / "events.jsonl").write_text(json.dumps({"kind": "session_end", "status": "completed",
+                                                     "wall_s": 3.2, "problems": []}) + "\n")
+    log = folder / "controller.jsonl"
+    log.write_text(json.dumps({"kind": "controller_start", "t_s": 0.0}) + "\n")
+    report = build_session_report(folder).read_text()
+    assert "No operator alarms (controller.jsonl has no `alarm` record)." in report
+    assert "- Status: completed, 3.2 s wall." in report and "| induction |" in report
+    log.write_text(log.read_text()
+                   + _alarm(30.0, "bis_lost", "raised", "high", "no valid BIS for 15 s: rate held")
+                   + _alarm(31.0, "sqi_low", "cleared", "low", "a clear without a raise")
+                   + _alarm(45.5, "bis_lost", "cleared", "high", "cleared")
+                   + _alarm(60.0, "syringe_near_empty", "raised", "low", "5 ml | left")
+                   + _alarm(70.0, "bis_lost", "raised", "high", "no valid BIS again")
+                   + _alarm(80.0, "bis_lost", "cleared", "high", "cleared")
+                   + '{"kind": "alarm", "name": "pump_lost", "priority": "hi')    # cut mid-line
+    # `hil report SESSION_DIR` rebuilds it
+    assert main(["report", str(folder)]) == 0
+    report = (folder / "report.md").read_text()
+    section = report[report.index("## Operator alarms"):]
+    rows = [[c.strip() for c in line.strip("|").split("|")] for line in section.splitlines()
+            if line.startswith("|") and not line.startswith("|---")]
+    assert rows == [
+        ["alarm", "priority", "raised at s", "cleared at s", "duration s", "text"],
+        ["bis_lost", "high", "30", "45.5", "15.5", "no valid BIS for 15 s: rate held"],
+        ["syringe_near_empty", "low", "60", "still active at end", "≥ 60 (to the end)", "5 ml / left"],
+        ["bis_lost", "high", "70", "80", "10", "no valid BIS again"],
+    ]
+    log.unlink()
+    assert "No controller.jsonl" in build_session_report(folder).read_text()

@@ -15,7 +15,8 @@ import pytest
 from tools import metrics
 from tools.cli import main
 from tools.scenario import parse_scenario
-from tools.report import build_report
+from tools.records import AlarmEpisode, alarm_episodes
+from tools.report import build_report, operator_alarms_section
 from tools.study import paper_study_scenarios, run_study
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -195,6 +196,70 @@ def test_missing_trends_and_broken_loops_are_reported_not_dropped(study, tmp_pat
     rows = table(section(report, "## Table 2"), "### Induction, with noise")
     assert next(r for r in rows if r[0] == "AMCNFC")[1] == "mean ± std, patients 1-12 (n = 1; 1 stuck*)"
     assert "AMCNFC in induction with noise: patient 9" in section(report, "## Where the results")
+
+
+def _alarm(t_s, name, state, priority="high"):
+    return json.dumps({"kind": "alarm", "name": name, "priority": priority, "state": state, "t_s": t_s,
+                       "wall_s": 0.0, "text": f"{name} {state}"}) + "\n"
+
+
+def test_the_report_counts_operator_alarms_per_session_and_study_wide(study, tmp_path):
+    out, _ = study
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy)
+    sessions = copy / "sessions"
+    with open(sessions / "induction-clean-pid-p09" / "controller.jsonl", "a") as f:
+        f.write(_alarm(10.0, "bis_lost", "raised") + _alarm(20.0, "bis_lost", "cleared")
+                + _alarm(30.0, "bis_lost", "raised") + _alarm(40.0, "sqi_low", "raised", "low"))
+    with open(sessions / "maintenance-noise-amcnfc-p13" / "controller.jsonl", "a") as f:
+        f.write(_alarm(50.0, "pump_lost", "raised", "medium") + _alarm(55.0, "pump_lost", "cleared", "medium"))
+    (sessions / "induction-noise-pid-p13" / "controller.jsonl").unlink()
+    build_report(copy, draw=False)
+    report = section((copy / "report.md").read_text(), "## Operator alarms")
+    names = sorted(p.name for p in sessions.iterdir())
+    episodes = {n: alarm_episodes(sessions / n / "controller.jsonl") for n in names
+                if (sessions / n / "controller.jsonl").exists()}
+    rows = table(report, "Alarms by session:")
+    header = rows[0]
+    body = {r[0]: dict(zip(header, r)) for r in rows[1:rows.index(["alarm", "priority", "raised", "sessions",
+                                                                   "still active at end"])]}
+    assert set(body) == set(names)
+    assert body["induction-noise-pid-p13"]["raised"] == "no controller.jsonl"
+    for name, found in episodes.items():
+        for priority in ("high", "medium", "low"):
+            assert int(body[name][priority]) == sum(e.priority == priority for e in found), name
+        assert body[name]["raised"] == (str(len(found)) if found else "no operator alarms")
+        assert int(body[name]["still active at end"]) == sum(e.cleared_t_s is None for e in found)
+    injected = [e for e in episodes["induction-clean-pid-p09"] if e.text.endswith("raised")]
+    assert [(e.name, e.raised_t_s, e.cleared_t_s) for e in injected] == [
+        ("bis_lost", 10.0, 20.0), ("bis_lost", 30.0, None), ("sqi_low", 40.0, None)]
+    wide_rows = table(report, "Alarms study-wide:")
+    start = wide_rows.index(["alarm", "priority", "raised", "sessions", "still active at end"])
+    wide = {r[0]: r for r in wide_rows[start + 1:]}
+    every = [e for found in episodes.values() for e in found]
+    assert set(wide) == {e.name for e in every}
+    for alarm, row in wide.items():
+        assert int(row[2]) == sum(e.name == alarm for e in every)
+        assert int(row[3]) == sum(any(e.name == alarm for e in found) for found in episodes.values())
+    assert wide["pump_lost"][1] == "medium" and wide["sqi_low"][1] == "low"
+
+
+def test_a_study_without_operator_alarms_says_so():
+    lines = operator_alarms_section([("a", [], False), ("b", [], True), ("c", None, False)])
+    text = "\n".join(lines)
+    assert lines[0] == "## Operator alarms"
+    assert "**No operator alarms** in any of the 2 sessions with a controller.jsonl" in text
+    assert "1 without one: c" in text and "| session |" not in text
+    # a priority the controller may add later gets its own column; baselines their own count
+    lines = operator_alarms_section([("a", [AlarmEpisode("x", "urgent", 1.0, None, "")], False),
+                                     ("b", [AlarmEpisode("x", "high", 2.0, 3.0, "")], True)])
+    rows = table("\n".join(lines), "Alarms by session:")
+    assert rows[0] == ["session", "high", "medium", "low", "urgent", "raised", "still active at end"]
+    assert rows[1] == ["a", "0", "0", "0", "1", "1", "1"]
+    assert rows[2] == ["b (baseline)", "1", "0", "0", "0", "1", "0"]
+    assert rows[3] == ["alarm", "priority", "raised in fault sessions", "raised in baselines", "sessions",
+                       "still active at end"]
+    assert rows[4] == ["x", "high, urgent", "1", "1", "2", "1"]
 
 
 def test_a_failing_session_is_recorded_as_failed(tmp_path, monkeypatch):

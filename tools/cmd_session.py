@@ -31,4 +31,6 @@ def run(args) -> int:
         print(line)
     if (out / "session.png").exists():
         print(f"  plot: {out / 'session.png'}")
+    if (out / "report.md").exists():
+        print(f"  report: {out / 'report.md'}")
     return 0 if result.ok else 1

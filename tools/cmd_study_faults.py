@@ -21,8 +21,11 @@ def register_study(studies) -> None:
                     "Asena serial), in parallel, then write report.md in the "
                     "output folder: per fault, who detected it and after how long, the supervisor's "
                     "decisions, BIS and rate during and after, recovery, alarms, whether the record "
-                    "is complete, PASS/FAIL for each expectation written in the scenario, and for BIS "
-                    "loss the hold and fallback times on both faces side by side. Exit "
+                    "is complete, PASS/FAIL for each expectation written in the scenario, for BIS "
+                    "loss the hold and fallback times on both faces side by side, and the patient "
+                    "in the 10 min from the fault's start (BIS outside 40-60, nadir, peak, drug) "
+                    "beside a fault-free baseline session (one per timeline, controller, patient "
+                    "and face), with a figure per fault; the controller's operator alarms. Exit "
                     "status: 0 when every session completed (failed expectations are reported, not "
                     "an error; see --strict), 1 if a session did not complete.")
     p.add_argument("--out", metavar="DIR", help="the study folder (default studies/faults-YYYYmmdd-HHMMSS)")
@@ -33,6 +36,9 @@ def register_study(studies) -> None:
                         "both pump faces (for tests)")
     p.add_argument("--scenarios", metavar="DIR",
                    help="a folder of fault scenarios (*.toml) instead of tools/scenarios/faults")
+    p.add_argument("--no-baselines", action="store_true",
+                   help="run no fault-free baselines (the patient tables then have no numbers "
+                        "without the fault)")
     p.add_argument("--strict", action="store_true", help="exit 1 also when an expectation failed")
     p.add_argument("--rebuild", action="store_true",
                    help="run nothing: rebuild report.md of the study in --out from its records")
@@ -41,8 +47,8 @@ def register_study(studies) -> None:
 
 
 def run_faults(args) -> int:
-    from tools.fault_study import (build_fault_report, fault_study_scenarios, load_fault_study,
-                                   run_fault_study, summarize_study)
+    from tools.fault_study import (build_fault_report, fault_study_scenarios, is_baseline,
+                                   load_fault_study, run_fault_study, summarize_study)
     from tools.scenario import ScenarioError
     if args.jobs is not None and args.jobs < 1:
         raise UsageError(f"--jobs must be at least 1, got {args.jobs}")
@@ -69,10 +75,12 @@ def run_faults(args) -> int:
         except ScenarioError as error:
             raise UsageError(str(error)) from None
         result = run_fault_study(scenarios, out, jobs=args.jobs, progress=not args.no_progress,
-                                 quick=args.quick)
+                                 quick=args.quick, baselines=not args.no_baselines)
         report, summary, failed_sessions = result.report, result.summary, result.failed_sessions
-    print(f"study faults: {summary.sessions} sessions, {summary.passed} of {summary.checks} "
-          f"expectations passed, {len(summary.failed)} failed; report: {report}")
+    baselines = sum(1 for p in (out / "sessions").iterdir() if p.is_dir() and is_baseline(p.name))
+    print(f"study faults: {summary.sessions} sessions (and {baselines} fault-free baselines), "
+          f"{summary.passed} of {summary.checks} expectations passed, {len(summary.failed)} failed; "
+          f"report: {report}")
     for row, check in summary.failed:
         print(f"  FAIL {row.session}: {check.check} expected {check.expected!r}, observed "
               f"{check.observed!r}" + (f" ({check.detail})" if check.detail else ""))

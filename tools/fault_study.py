@@ -57,9 +57,36 @@ BIS and rate during the fault and after it (FaultOutcome has neither):
   after:  [t1, t1 + AFTER_SPAN_S), cut at the session's end;
 BIS is the patient's (bis_true: the measured one is missing while the sensor
 is off), rate the pump's delivered rate (rate_mg_min).
+
+The patient after the fault (issue: "the fault study judges the patient"):
+- Baselines: for every distinct fault-free session of the study (a session's
+  scenario without its [[events]], its name and description: the timeline,
+  seeds, patient, controller and pump face), one baseline session, the same
+  Scenario with events=() (baseline_scenarios). Several fault files share one
+  timeline, so the quick study's 12 fault sessions need 6 baselines (3
+  controllers x 2 pump faces). Named baseline-TIMELINE-FACE-ALGORITHM-pNN,
+  TIMELINE a hash of what the session runs but for the controller, patient and
+  face (e.g. `baseline-51a7fc49-can-amcnfc-p13`); the report counts
+  them as no fault, and pairs a fault session with its baseline by the full
+  key computed from both scenario.toml files, not by name.
+- The window: [t0, t0 + PATIENT_WINDOW_S) from the fault's start t0 (600 s),
+  cut at the session's end (the report says so: the fault files end 120 s
+  after their fault). In it, from trend.csv, the patient's BIS (bis_true):
+  seconds outside 40-60 (the band closed, as tools/metrics.py's), nadir and
+  peak; the drug delivered in mg (rate_mg_min, zero-order hold: sum of rate x
+  dt / 60, as the metrics' Q); and the same window of the baseline: its drug,
+  the difference (with - without), its seconds outside 40-60.
+- One figure per fault (figures/fault-FAULT.png, tools/plots.py
+  plot_fault_comparison): the patient's BIS and the delivered rate with and
+  without the fault, for the session of REPRESENTATIVE (AMCNFC on patient 13)
+  when the study has it (else its first session), the fault shaded.
+- Operator alarms (the controller's `alarm` records in controller.jsonl): per
+  session (baselines too) by priority, and study-wide by name
+  (tools/report.py operator_alarms_section).
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import re
@@ -70,9 +97,10 @@ from pathlib import Path
 import numpy as np
 
 from tools.faults_check import CheckResult, FaultOutcome, check_outcome, fault_outcomes
+from tools.metrics import sampling_period_s
 from tools.records import read_trend
 from tools.scenario import (AlgorithmSpec, PatientSpec, Scenario, ScenarioError, derive_seed,
-                            load_scenario, parse_scenario)
+                            load_scenario, parse_scenario, scenario_to_toml)
 from tools.study import default_settings, run_study
 
 FAULTS_DIR = Path(__file__).parent / "scenarios" / "faults"
@@ -88,13 +116,18 @@ FACES = ("can", "serial")
 FACE_LABELS = {"can": "CAN", "serial": "serial"}
 # faults that silence the BIS monitor (the pump is untouched), run on both pump faces;
 # serial_loss on port "bis" counts at rate 1.0 (the line dead, bis_loss_event)
-BIS_LOSS_KINDS = ("bis_unplugged", "sensor_off", "lead_off", "bis_monitor_killed")
+BIS_LOSS_KINDS = ("bis_unplugged", "sensor_off", "lead_off", "bis_monitor_killed", "bis_stale")
 BIS_LOSS_EVENTS = ("hold_started", "fallback_started")   # the controller's, compared between faces
 TICK_S = 1.0
-CHECK_ORDER = ("detected_by", "within_s", "decision", "pump_state", "alarms", "recovered_within_s",
-               "record_complete")
+BASELINE_PREFIX = "baseline-"      # a fault-free baseline session's name starts so
+PATIENT_WINDOW_S = 600.0           # the patient is judged in [fault start, + this)
+PATIENT_BAND = (40.0, 60.0)
+REPRESENTATIVE = ("amcnfc", 13)    # the session each fault's figure shows, when the study has it
+CHECK_ORDER = ("detected_by", "within_s", "decision", "pump_state", "alarms", "operator_alarms",
+               "loss_rate_bounded", "recovered_within_s", "record_complete")
 CHECK_LABELS = {"detected_by": "detected by", "within_s": "within", "decision": "decision",
-                "pump_state": "pump", "alarms": "alarms", "recovered_within_s": "recovery",
+                "pump_state": "pump", "alarms": "alarms", "operator_alarms": "operator alarms",
+                "loss_rate_bounded": "no more drug", "recovered_within_s": "recovery",
                 "record_complete": "record"}
 
 
@@ -174,6 +207,9 @@ def fault_study_scenarios(quick: bool = False, folder: str | Path | None = None,
     out = []
     stems = {p.stem for p in files}
     for path in files:
+        if path.stem.startswith(BASELINE_PREFIX):
+            raise ScenarioError(f"{path}: a fault scenario's name may not start with "
+                                f"{BASELINE_PREFIX!r}, the study's fault-free baselines' prefix")
         base = load_fault_scenario(path)
         for face in scenario_faces(base):
             if face != base.pump.face and f"{path.stem}-{face}" in stems:
@@ -183,6 +219,67 @@ def fault_study_scenarios(quick: bool = False, folder: str | Path | None = None,
             for algorithm in controllers:
                 for patient in patients:
                     out.append(study_session(base, path.stem, algorithm, patient, face))
+    return out
+
+
+def _neutral(scenario: Scenario, keep_run: bool = True) -> Scenario:
+    """The scenario without what does not change the run (name, description, events);
+    keep_run=False also without the controller, patient and pump face."""
+    out = replace(scenario, name="baseline", description="", events=())
+    if not keep_run:
+        out = replace(out, algorithm=AlgorithmSpec(), patient=PatientSpec(table=13),
+                      pump=replace(out.pump, face="can"))
+    return out
+
+
+def _digest(scenario: Scenario) -> str:
+    # through the writer and the parser once, so an in-memory scenario and the one read
+    # back from a session's scenario.toml give the same text
+    text = scenario_to_toml(parse_scenario(scenario_to_toml(scenario)))
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+
+def baseline_key(scenario: Scenario) -> str:
+    """What a fault-free run of the scenario is: equal keys, the same baseline session."""
+    return _digest(_neutral(scenario))
+
+
+def is_baseline(scenario_or_name) -> bool:
+    """A baseline session (by its name, or a Scenario: named so and without events)."""
+    if isinstance(scenario_or_name, Scenario):
+        return scenario_or_name.name.startswith(BASELINE_PREFIX) and not scenario_or_name.events
+    return str(scenario_or_name).startswith(BASELINE_PREFIX)
+
+
+def baseline_session(scenario: Scenario, faults=()) -> Scenario:
+    """The fault-free baseline of a fault session: the same Scenario, events=(), named
+    baseline-TIMELINE-FACE-ALGORITHM-pNN."""
+    timeline = _digest(_neutral(scenario, keep_run=False))[:8]
+    algorithm, patient = scenario.algorithm.name, scenario.patient.table
+    who = f"-p{patient:02d}" if patient is not None else ""
+    of = f" of {', '.join(faults)}" if faults else ""
+    return replace(
+        scenario, name=f"{BASELINE_PREFIX}{timeline}-{scenario.pump.face}-{algorithm}{who}",
+        description=(f"Fault-free baseline{of}: the same timeline and seeds without the fault "
+                     f"({CONTROLLER_LABELS.get(algorithm, algorithm)}, patient "
+                     f"{'-' if patient is None else patient}, {FACE_LABELS.get(scenario.pump.face, scenario.pump.face)} pump)"),
+        events=())
+
+
+def baseline_scenarios(scenarios: list[Scenario]) -> list[Scenario]:
+    """One baseline per distinct baseline_key of the fault sessions, in their order."""
+    groups: dict[str, list[Scenario]] = {}
+    for scenario in scenarios:
+        if scenario.events and not is_baseline(scenario):
+            groups.setdefault(baseline_key(scenario), []).append(scenario)
+    out, names = [], set()
+    for key, group in groups.items():
+        faults = list(dict.fromkeys(_split_name(s.name, s)[0] for s in group))
+        baseline = baseline_session(group[0], faults)
+        if baseline.name in names:    # the same timeline, controller, patient and face, but
+            baseline = replace(baseline, name=f"{baseline.name}-{key[:8]}")  # not the same run
+        names.add(baseline.name)
+        out.append(baseline)
     return out
 
 
@@ -200,11 +297,15 @@ class FaultStudyResult:
 
 
 def run_fault_study(scenarios: list[Scenario], out_dir: str | Path, jobs: int | None = None,
-                    progress: bool = True, quick: bool = False, stream=None) -> FaultStudyResult:
-    """Run the sessions with tools/study.py's runner (parallel, progress, study.json),
-    then write report.md from the records. Ctrl-C: the report of what ran, then
-    KeyboardInterrupt again (run_study records the sessions not run)."""
+                    progress: bool = True, quick: bool = False, stream=None,
+                    baselines: bool = True) -> FaultStudyResult:
+    """Run the sessions, and (baselines) their fault-free baselines, with tools/study.py's
+    runner (parallel, progress, study.json), then write report.md from the records.
+    Ctrl-C: the report of what ran, then KeyboardInterrupt again (run_study records the
+    sessions not run)."""
     out_dir = Path(out_dir)
+    if baselines:
+        scenarios = list(scenarios) + baseline_scenarios(scenarios)
     try:
         result = run_study(scenarios, out_dir, jobs=jobs, progress=progress, runner="bus",
                            session_plots=False, study="faults", quick=quick, stream=stream)
@@ -230,6 +331,76 @@ class Window:
 
 
 @dataclass
+class WindowNumbers:
+    """The patient in one window of one session's trend (None: no sample in it)."""
+
+    covered_s: float = 0.0             # seconds of trend rows in the window
+    outside_s: float | None = None     # patient's BIS outside PATIENT_BAND (closed)
+    bis_nadir: float | None = None
+    bis_peak: float | None = None
+    drug_mg: float | None = None       # delivered: sum of rate_mg_min x dt / 60
+
+
+def window_numbers(trend: dict, start_s: float, end_s: float) -> WindowNumbers:
+    """The patient's BIS (bis_true) and the drug delivered (rate_mg_min) in [start_s, end_s);
+    each row stands for dt s (the record's median step), as in tools/metrics.py."""
+    t = trend.get("t_s")
+    if t is None or not len(t) or end_s <= start_s:
+        return WindowNumbers()
+    t = np.asarray(t, dtype=float)
+    dt = sampling_period_s(t)
+    rows = (t >= start_s) & (t < end_s)
+    out = WindowNumbers(covered_s=float(rows.sum() * dt))
+    bis = trend.get("bis_true")
+    if bis is not None:
+        values = np.asarray(bis, dtype=float)[rows]
+        values = values[np.isfinite(values)]
+        if values.size:
+            low, high = PATIENT_BAND
+            out.outside_s = float(np.count_nonzero((values < low) | (values > high)) * dt)
+            out.bis_nadir, out.bis_peak = float(values.min()), float(values.max())
+    rate = trend.get("rate_mg_min")
+    if rate is not None:
+        values = np.asarray(rate, dtype=float)[rows]
+        values = values[np.isfinite(values)]
+        if values.size:
+            out.drug_mg = float(values.sum() * dt / 60.0)
+    return out
+
+
+@dataclass
+class PatientWindow:
+    """[start_s, end_s): PATIENT_WINDOW_S from the fault's start, cut at the session's end."""
+
+    start_s: float
+    end_s: float
+    fault: WindowNumbers
+    baseline_session: str | None = None     # None: the study has no baseline for this session
+    baseline_status: str | None = None
+    baseline: WindowNumbers | None = None
+
+    @property
+    def clipped(self) -> bool:
+        return self.end_s - self.start_s < PATIENT_WINDOW_S - 1e-9
+
+    @property
+    def drug_difference_mg(self) -> float | None:
+        if self.baseline is None or self.baseline.drug_mg is None or self.fault.drug_mg is None:
+            return None
+        return self.fault.drug_mg - self.baseline.drug_mg
+
+
+@dataclass
+class Baseline:
+    """A baseline session's record, as the report reads it."""
+
+    session: str
+    status: str
+    trend: dict
+    problems: list[str]
+
+
+@dataclass
 class FaultRow:
     """One fault of one session: what happened and what was checked."""
 
@@ -250,6 +421,8 @@ class FaultRow:
     # a BIS-loss fault: the controller's first hold_started / fallback_started in the fault's
     # window (rig's clock, s; None: not in the record); None for other faults
     bis_events: dict | None = None
+    # the patient in the PATIENT_WINDOW_S after the fault's start, with and without the fault
+    patient_window: "PatientWindow | None" = None
 
     @property
     def passed(self) -> int:
@@ -363,9 +536,46 @@ def _fault_span(scenario: Scenario, outcome: FaultOutcome) -> tuple[float, float
     return t0, t1
 
 
-def load_session_rows(name: str, folder: Path | None, entry: dict | None) -> list[FaultRow]:
+def load_baselines(folders: dict[str, Path], entries: dict[str, dict]) -> dict[str, Baseline]:
+    """The baseline sessions of a study, by baseline_key of their scenario.toml."""
+    out = {}
+    for name in sorted(set(folders) | set(entries)):
+        if not is_baseline(name) or name not in folders:
+            continue
+        folder = folders[name]
+        try:
+            scenario = parse_scenario((folder / "scenario.toml").read_text(encoding="utf-8"),
+                                      source=str(folder / "scenario.toml"))
+        except (OSError, ScenarioError):
+            continue
+        if scenario.events:
+            continue
+        status, problems = _session_status(folder, entries.get(name))
+        try:
+            trend = read_trend(folder / "trend.csv")
+        except (OSError, ValueError) as error:
+            trend, problems = {}, problems + [f"trend.csv: {error}"]
+        out[baseline_key(scenario)] = Baseline(name, status, trend, problems)
+    return out
+
+
+def patient_window(scenario: Scenario, trend: dict, start_s: float,
+                   baselines: dict[str, Baseline] | None) -> PatientWindow:
+    """The patient from a fault's start: PATIENT_WINDOW_S, cut at the session's end."""
+    end_s = min(start_s + PATIENT_WINDOW_S, scenario.duration_s)
+    window = PatientWindow(start_s, end_s, window_numbers(trend, start_s, end_s))
+    baseline = (baselines or {}).get(baseline_key(scenario))
+    if baseline is not None:
+        window.baseline_session, window.baseline_status = baseline.session, baseline.status
+        window.baseline = window_numbers(baseline.trend, start_s, end_s)
+    return window
+
+
+def load_session_rows(name: str, folder: Path | None, entry: dict | None,
+                      baselines: dict[str, Baseline] | None = None) -> list[FaultRow]:
     """One FaultRow per fault event of a session's record (one row saying what is
-    missing when the record cannot be read)."""
+    missing when the record cannot be read); `baselines` (load_baselines's) give each
+    row the patient's window without the fault."""
     scenario, problems = None, []
     if folder is not None:
         try:
@@ -401,13 +611,14 @@ def load_session_rows(name: str, folder: Path | None, entry: dict | None) -> lis
             bis_events = first_bis_loss_events(changes, t0, min(later, default=math.inf))
         rows.append(FaultRow(name, fault, algorithm, patient, status, outcome.index, event.kind,
                              outcome, during, after, checks, list(problems), scenario.pump.face,
-                             twin_of, bis_events))
+                             twin_of, bis_events, patient_window(scenario, trend, t0, baselines)))
     return rows
 
 
 def load_fault_study(study_dir: str | Path) -> tuple[dict, list[FaultRow]]:
-    """study.json (or {}) and the rows of every session (folders and study.json
-    entries), in report order: fault, controller (CONTROLLERS order), patient."""
+    """study.json (or {}) and the rows of every fault session (folders and study.json
+    entries; not the baselines, which give each row its patient window), in report
+    order: fault, controller (CONTROLLERS order), patient."""
     study_dir = Path(study_dir)
     info = {}
     try:
@@ -419,9 +630,12 @@ def load_fault_study(study_dir: str | Path) -> tuple[dict, list[FaultRow]]:
     entries = {e.get("name"): e for e in info.get("sessions", []) if isinstance(e, dict)}
     sessions = study_dir / "sessions"
     folders = {p.name: p for p in sessions.iterdir() if p.is_dir()} if sessions.is_dir() else {}
+    baselines = load_baselines(folders, entries)
     rows = []
     for name in sorted(set(folders) | set(entries)):
-        rows += load_session_rows(name, folders.get(name), entries.get(name))
+        if is_baseline(name):
+            continue
+        rows += load_session_rows(name, folders.get(name), entries.get(name), baselines)
     order = {a: i for i, a in enumerate(CONTROLLERS)}
     patient_order = {p: i for i, p in enumerate(PATIENTS)}
     rows.sort(key=lambda r: (r.fault, order.get(r.algorithm, len(order)), r.algorithm,
@@ -455,18 +669,66 @@ def summarize_study(rows: list[FaultRow]) -> Summary:
 
 # --- the report -----------------------------------------------------------------------
 
-def build_fault_report(study_dir: str | Path) -> Path:
-    """Write study_dir/report.md from the records alone (sessions/*/scenario.toml,
-    trend.csv, events.jsonl, controller.jsonl, and study.json); return its path.
-    The same records give the same report, byte for byte."""
+def build_fault_report(study_dir: str | Path, draw: bool = True) -> Path:
+    """Write study_dir/report.md (and, draw, figures/fault-*.png) from the records alone
+    (sessions/*/scenario.toml, trend.csv, events.jsonl, controller.jsonl, and study.json);
+    return its path. The same records give the same report, byte for byte."""
     study_dir = Path(study_dir)
     info, rows = load_fault_study(study_dir)
-    return write_fault_report(study_dir, info, rows)
+    return write_fault_report(study_dir, info, rows, draw=draw)
 
 
-def write_fault_report(study_dir: Path, info: dict, rows: list[FaultRow]) -> Path:
-    """report.md from what load_fault_study read."""
+def _study_sessions(study_dir: Path, info: dict) -> list[str]:
+    """Every session of the study: its folders and study.json's entries, by name."""
+    names = {e.get("name") for e in info.get("sessions", []) if isinstance(e, dict) and e.get("name")}
+    sessions = study_dir / "sessions"
+    if sessions.is_dir():
+        names |= {p.name for p in sessions.iterdir() if p.is_dir()}
+    return sorted(names)
+
+
+def representative_row(rows: list[FaultRow]) -> FaultRow | None:
+    """The session a fault's figure shows: REPRESENTATIVE's if it has a baseline, else the
+    first with one (first event only)."""
+    candidates = [r for r in rows if r.event_index == 0 and r.patient_window is not None
+                  and r.patient_window.baseline_session is not None and r.outcome is not None]
+    for row in candidates:
+        if (row.algorithm, row.patient) == REPRESENTATIVE:
+            return row
+    return candidates[0] if candidates else None
+
+
+def draw_fault_figure(study_dir: Path, fault: str, rows: list[FaultRow]) -> str | None:
+    """figures/fault-FAULT.png: the representative session with and without the fault;
+    its path relative to study_dir (None: no session with a baseline to draw)."""
+    from tools.plots import plot_fault_comparison
+    row = representative_row(rows)
+    if row is None:
+        return None
+    sessions = study_dir / "sessions"
+    try:
+        with_fault = read_trend(sessions / row.session / "trend.csv")
+        without = read_trend(sessions / row.patient_window.baseline_session / "trend.csv")
+    except (OSError, ValueError):
+        return None
+    spans = [(r.during.start_s, r.during.end_s) for r in rows
+             if r.session == row.session and r.during is not None]
+    w = row.patient_window
+    relative = f"figures/fault-{fault}.png"
+    plot_fault_comparison(with_fault, without, study_dir / relative, fault_spans=spans,
+                          window=(w.start_s, w.end_s),
+                          title=f"{fault}: {CONTROLLER_LABELS.get(row.algorithm, row.algorithm)}, patient "
+                                f"{row.patient}, {FACE_LABELS.get(row.face, row.face)} pump: the patient's "
+                                f"BIS with and without the fault")
+    return relative
+
+
+def write_fault_report(study_dir: Path, info: dict, rows: list[FaultRow], draw: bool = True) -> Path:
+    """report.md (and, draw, the figures) from what load_fault_study read."""
+    from tools.report import operator_alarms_section, session_alarms
     summary = summarize_study(rows)
+    names = _study_sessions(study_dir, info)
+    baselines = [n for n in names if is_baseline(n)]
     lines = ["# Fault study: each fault against each controller", "",
              "Each fault of tools/scenarios/faults/ (one file each, with the outcome expected of it "
              "and why) is injected into a lockstep session through the bus, once per controller and "
@@ -476,15 +738,28 @@ def write_fault_report(study_dir: Path, info: dict, rows: list[FaultRow]) -> Pat
              "`study.json`; how each observation is measured is tools/faults_check.py's.", ""]
     if info.get("quick"):
         lines += ["**Quick study** (`--quick`): a few faults on one patient, for the tests.", ""]
-    lines += _summary_section(rows, summary)
+    lines += _summary_section(rows, summary, len(baselines))
     lines += bis_loss_section(rows)
     lines += _reading_section()
     by_fault: dict[str, list[FaultRow]] = {}
     for row in rows:
         by_fault.setdefault(row.fault, []).append(row)
+    figures = study_dir / "figures"
+    if draw and figures.is_dir():
+        for stale in figures.glob("fault-*.png"):
+            stale.unlink()
     for fault, fault_rows in by_fault.items():
-        lines += _fault_section(study_dir, fault, fault_rows)
-    lines += _run_section(info)
+        if draw:
+            figure = draw_fault_figure(study_dir, fault, fault_rows)
+        else:
+            figure = f"figures/fault-{fault}.png" if (study_dir / f"figures/fault-{fault}.png").exists() else None
+        lines += _fault_section(study_dir, fault, fault_rows, figure)
+    ordered = list(dict.fromkeys(r.session for r in rows)) + baselines
+    folders = study_dir / "sessions"
+    lines += operator_alarms_section(
+        [(n, session_alarms(folders / n if (folders / n).is_dir() else None), is_baseline(n))
+         for n in ordered])
+    lines += _run_section(info, len(baselines))
     out = study_dir / "report.md"
     out.write_text("\n".join(lines).rstrip("\n") + "\n", encoding="utf-8")
     return out
@@ -494,7 +769,7 @@ def _label(row: FaultRow) -> str:
     return f"{CONTROLLER_LABELS.get(row.algorithm, row.algorithm)} p{'-' if row.patient is None else row.patient}"
 
 
-def _summary_section(rows: list[FaultRow], summary: Summary) -> list[str]:
+def _summary_section(rows: list[FaultRow], summary: Summary, baselines: int = 0) -> list[str]:
     faults = list(dict.fromkeys(r.fault for r in rows))
     files = list(dict.fromkeys(r.fault for r in rows if r.twin_of is None))
     twins = list(dict.fromkeys(r.fault for r in rows if r.twin_of is not None))
@@ -507,7 +782,12 @@ def _summary_section(rows: list[FaultRow], summary: Summary) -> list[str]:
             + (f", and {len(twins)} BIS-loss fault{'s' if len(twins) != 1 else ''} on the other pump "
                f"face too" if twins else "")
             + f". **{summary.passed} of {summary.checks} expectations passed, "
-              f"{len(summary.failed)} failed.**")
+              f"{len(summary.failed)} failed.**"
+            + (f" Beside them, {baselines} fault-free baseline session{'s' if baselines != 1 else ''} "
+               f"(`{BASELINE_PREFIX}...`: the same timelines and seeds without the fault, one per "
+               f"controller, patient, pump face and timeline), which are no fault and count in no "
+               f"table but the patient's." if baselines else
+               " No fault-free baselines: the patient tables have no \"without the fault\" numbers."))
     if summary.incomplete_sessions:
         text += (f" {len(summary.incomplete_sessions)} sessions did not complete: "
                  + ", ".join(summary.incomplete_sessions) + ".")
@@ -646,7 +926,18 @@ def _reading_section() -> list[str]:
             f"fault: its first {ONE_OFF_SPAN_S:g} s); **after**: the {AFTER_SPAN_S:g} s after it.",
             "- **recovered s**: from the fault's end to the first tick at which the supervisor fed the "
             "algorithm and the pump delivered the rate decided (not: not within the session).",
-            "- **alarms**: raised by the pump from the start of the fault to 30 s after its end.",
+            "- **alarms**: raised by the pump from the start of the fault to 30 s after its end "
+            "(the controller's operator alarms are in \"Operator alarms\", at the end).",
+            f"- **Patient** (the third table): the patient's BIS (`bis_true`, not the monitor's "
+            f"`bis_measured`, which is missing while the sensor is off) in the {PATIENT_WINDOW_S:g} s "
+            f"from the fault's start, [t0, t0 + {PATIENT_WINDOW_S:g} s), cut at the session's end "
+            f"(**window s** gives the window; the section says when it is shorter): **outside "
+            f"{PATIENT_BAND[0]:g}-{PATIENT_BAND[1]:g} s**, the seconds outside the band (closed: "
+            f"{PATIENT_BAND[0]:g} and {PATIENT_BAND[1]:g} are inside), **nadir** and **peak**; "
+            f"**drug**: propofol delivered in the window (the pump's delivered rate, each second's "
+            f"rate x 1 s, in mg); **without the fault**: the same window of the fault-free baseline "
+            f"session (the same timeline, seeds, controller, patient and pump face), and **Δ drug**: "
+            f"with - without.",
             "- The second table checks each expectation written in the scenario: PASS, or FAIL with "
             "what was observed.", ""]
 
@@ -705,6 +996,10 @@ def expect_text(event) -> str:
         parts.append(f"pump {x.pump_state}")
     if x.alarms is not None:
         parts.append("pump alarms: " + (", ".join(x.alarms) if x.alarms else "none"))
+    if x.operator_alarms is not None:
+        parts.append("operator alarms: " + (", ".join(x.operator_alarms) if x.operator_alarms else "none"))
+    if x.loss_rate_bounded:
+        parts.append("never more drug than in the minute before")
     if x.recovered_within_s is not None:
         parts.append(f"normal control within {x.recovered_within_s:g} s of the end")
     if x.record_complete is not None:
@@ -758,7 +1053,65 @@ def _checked_line(row: FaultRow, checks: list[str]) -> str:
     return "| " + " | ".join(cells) + " |"
 
 
-def _fault_section(study_dir: Path, fault: str, rows: list[FaultRow]) -> list[str]:
+def _one(value: float | None, fmt: str = ".1f", signed: bool = False) -> str:
+    if value is None or not math.isfinite(value):
+        return "-"
+    return format(value, ("+" if signed else "") + fmt)
+
+
+def _seconds(value: float | None) -> str:
+    return "-" if value is None else f"{value:g}"
+
+
+def _patient_line(row: FaultRow) -> str:
+    who = [CONTROLLER_LABELS.get(row.algorithm, row.algorithm), str(row.patient or "-")]
+    w = row.patient_window
+    if w is None:
+        return "| " + " | ".join(who + ["-"] * 8) + " |"
+    f, b = w.fault, w.baseline
+    window = f"{w.start_s:g}–{w.end_s:g}"
+    if f.covered_s < w.end_s - w.start_s - 1e-9:
+        window += f" ({f.covered_s:g} s recorded)"
+    if b is None:
+        without = ["no baseline"] + ["-"] * 2
+    else:
+        without = [_one(b.drug_mg), _one(w.drug_difference_mg, signed=True), _seconds(b.outside_s)]
+        if w.baseline_status != "completed":
+            without[0] += f" (baseline {w.baseline_status})"
+    cells = who + [window, _seconds(f.outside_s), _one(f.bis_nadir), _one(f.bis_peak), _one(f.drug_mg)]
+    return "| " + " | ".join(cells + without) + " |"
+
+
+PATIENT_HEADER = ["controller", "patient", "window s",
+                  f"outside {PATIENT_BAND[0]:g}-{PATIENT_BAND[1]:g} s", "BIS nadir", "BIS peak",
+                  "drug mg", "drug without the fault mg", "Δ drug mg",
+                  f"outside {PATIENT_BAND[0]:g}-{PATIENT_BAND[1]:g} without the fault s"]
+
+
+def _window_note(rows: list[FaultRow]) -> str:
+    windows = [r.patient_window for r in rows if r.patient_window is not None]
+    if not windows:
+        return ""
+    spans = sorted({(w.start_s, w.end_s) for w in windows})
+    text = ("The patient's BIS (`bis_true`) and the drug in "
+            + ", ".join(f"[{a:g} s, {b:g} s)" for a, b in spans) + ": ")
+    if any(w.clipped for w in windows):
+        shortest = min(w.end_s - w.start_s for w in windows)
+        text += (f"**the session ends {shortest:g} s after the fault's start, so the window is "
+                 f"{shortest:g} s of the {PATIENT_WINDOW_S:g} s**")
+    else:
+        text += f"the {PATIENT_WINDOW_S:g} s from the fault's start"
+    bases = sorted({w.baseline_session for w in windows if w.baseline_session})
+    missing = sum(1 for w in windows if w.baseline_session is None)
+    if bases:
+        text += "; without the fault: " + ", ".join(f"`{b}`" for b in bases)
+    if missing:
+        text += f"; {missing} session{'s' if missing != 1 else ''} without a baseline in the study"
+    return text + "."
+
+
+def _fault_section(study_dir: Path, fault: str, rows: list[FaultRow],
+                   figure: str | None = None) -> list[str]:
     lines = [f"## {fault}", ""]
     first = next((r for r in rows if r.outcome is not None), None)
     scenario = None
@@ -794,10 +1147,23 @@ def _fault_section(study_dir: Path, fault: str, rows: list[FaultRow]) -> list[st
             header = ["controller", "patient"] + [CHECK_LABELS[c] for c in checks]
             lines += [f"Checked{suffix}:", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
             lines += [_checked_line(r, checks) for r in these] + [""]
+        note = _window_note(these)
+        lines += [f"Patient{suffix}, {PATIENT_WINDOW_S / 60:g} min from the fault's start:", ""]
+        if note:
+            lines += [note, ""]
+        lines += ["| " + " | ".join(PATIENT_HEADER) + " |", "|" + "---|" * len(PATIENT_HEADER)]
+        lines += [_patient_line(r) for r in these] + [""]
+    if figure is not None:
+        row = representative_row(rows)
+        lines += [f"Figure: [the patient's BIS with and without the fault]({figure}), "
+                  f"{CONTROLLER_LABELS.get(row.algorithm, row.algorithm)} on patient {row.patient} "
+                  f"(`{row.session}` and `{row.patient_window.baseline_session}`); the fault shaded, "
+                  f"the window judged between the dotted lines.", "",
+                  f"![{fault}: the patient's BIS with and without the fault]({figure})", ""]
     return lines
 
 
-def _run_section(info: dict) -> list[str]:
+def _run_section(info: dict, baselines: int = 0) -> list[str]:
     lines = ["## The run", ""]
     if not info:
         return lines + ["No study.json: the sessions were read from sessions/ alone.", ""]
@@ -810,6 +1176,10 @@ def _run_section(info: dict) -> list[str]:
                  + (" (interrupted)" if info.get("interrupted") else ""))
     lines.append(f"- machine: {machine.get('processor', '?')}, {machine.get('cpus', '?')} CPUs, "
                  f"Python {machine.get('python', '?')}")
+    sessions = [s for s in info.get("sessions", []) if isinstance(s, dict)]
+    if sessions:
+        lines.append(f"- {len(sessions)} sessions run: {len(sessions) - baselines} with a fault, "
+                     f"{baselines} fault-free baselines")
     if walls:
         lines.append(f"- session wall time: median {float(np.median(walls)):.1f} s, "
                      f"max {max(walls):.1f} s")

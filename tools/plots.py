@@ -12,6 +12,10 @@ a PNG and returns the Figure, so tests and callers can look inside it.
   patients in one figure, patient 9 dashed (paper figs. 8 to 11, 13 to 16).
 - plot_stimulation_profile(profile, out_path): the surgical stimulation
   profile (paper fig. 12) with the labels A to H.
+- plot_fault_comparison(with_fault, without_fault, out_path, fault_spans=...):
+  one session with a fault beside its fault-free baseline (the fault study):
+  the patient's BIS and the delivered rate, both runs, the fault shaded, the
+  window judged after its start marked.
 
 A trend is read_trend's dict of columns, or a path to a trend.csv.
 """
@@ -189,6 +193,61 @@ def plot_stimulation_profile(profile: Sequence[tuple[float, float]] | Callable[[
     ax.grid(True, alpha=0.3)
     ax.legend(loc="lower right", fontsize="small")
     ax.set_title(title or "Surgical stimulation profile (after Struys et al. 2004)")
+    _save(fig, out_path)
+    return fig
+
+
+def plot_fault_comparison(with_fault: Trend | str | Path, without_fault: Trend | str | Path | None,
+                          out_path: str | Path, fault_spans: Sequence[tuple[float, float]] = (),
+                          window: tuple[float, float] | None = None, title: str | None = None,
+                          target: float = 50.0, bis_column: str = "bis_true",
+                          from_s: float | None = None) -> Figure:
+    """BIS (`bis_column`, default the patient's) and delivered rate of a session with a
+    fault and of the same session without it (None: not drawn), against time in s.
+    `fault_spans` [(t0, t1)] are shaded; `window` (start, end) is the span judged after
+    the fault, marked by its edges; `from_s` is where the time axis starts (default: 300 s
+    before the first fault, or 0)."""
+    fault = _load(with_fault)
+    baseline = _load(without_fault) if without_fault is not None else None
+    fig = _figure(10.0, 6.5)
+    ax_bis, ax_rate = fig.subplots(2, 1, sharex=True, gridspec_kw={"height_ratios": [3, 2]})
+    _band_and_target(ax_bis, target)
+    who = "patient" if bis_column == "bis_true" else "measured"
+    for trend, style in ((baseline, {"color": "black", "ls": "--", "lw": 1.2, "label": "without the fault"}),
+                         (fault, {"color": "tab:blue", "lw": 1.5, "label": "with the fault"})):
+        if trend is None:
+            continue
+        t_s = np.asarray(trend["t_s"], dtype=float)
+        ax_bis.plot(t_s, np.asarray(trend[bis_column], dtype=float),
+                    **dict(style, label=f"BIS ({who}) {style['label']}"))
+        ax_rate.step(t_s, np.asarray(trend["rate_mg_min"], dtype=float), where="post",
+                     **dict(style, label=f"delivered {style['label']}"))
+    for i, (t0, t1) in enumerate(fault_spans):
+        for ax in (ax_bis, ax_rate):
+            ax.axvspan(t0, t1, color="tab:red", alpha=0.15, lw=0, label="fault" if i == 0 and ax is ax_bis else None)
+    if window is not None:
+        for ax in (ax_bis, ax_rate):
+            for edge in window:
+                ax.axvline(edge, color="tab:red", ls=":", lw=1.0)
+        ax_bis.text(window[0], 1.01, " window judged", transform=ax_bis.get_xaxis_transform(),
+                    ha="left", va="bottom", fontsize="small", color="tab:red")
+    t_all = np.asarray(fault["t_s"], dtype=float)
+    if t_all.size:
+        start = from_s
+        if start is None:
+            first = min((t0 for t0, _ in fault_spans), default=None)
+            start = 0.0 if first is None else max(0.0, first - 300.0)
+        ax_rate.set_xlim(start, float(t_all[-1]))
+    ax_bis.set_ylim(0, 100)
+    ax_bis.set_ylabel("BIS (0-100)")
+    ax_bis.legend(loc="lower left", fontsize="small")
+    ax_bis.grid(True, alpha=0.3)
+    ax_rate.set_ylim(bottom=0)
+    ax_rate.set_ylabel("Propofol rate (mg/min)")
+    ax_rate.set_xlabel("Time (s)")
+    ax_rate.legend(loc="lower left", fontsize="small")
+    ax_rate.grid(True, alpha=0.3)
+    fig.suptitle(title or "BIS with and without the fault")
     _save(fig, out_path)
     return fig
 

@@ -25,13 +25,28 @@ session_end: wall-clock durations) and `waited_s` (session_continue: how long a
 controller kill's hold waited for the session). controller.jsonl carries
 `wall_s` on every record (time.time(), for latency studies), and its
 controller_start the settings as given.
+
+Operator alarms. The controller writes its alarms to controller.jsonl, one
+record per change: {"kind": "alarm", "name": "bis_lost", "priority": "high",
+"state": "raised" | "cleared", "t_s": 512.0, "wall_s": ..., "text": "..."}.
+`alarm_episodes(path)` pairs them into AlarmEpisode (name, priority, raised,
+cleared or None, the raise's text), in the order raised:
+- an alarm is one episode from its raise to its next clear, by name (any name:
+  bis_lost, pump_lost, sqi_low, ... are not listed here);
+- a raise of an alarm already active is part of that episode (ignored);
+- a clear of an alarm that is not active is ignored;
+- a raise never cleared is an episode still active at the end (cleared None);
+- the same rule as the trend for a crashed writer: an unterminated last line is
+  dropped; so is any line that is not a JSON object with a numeric t_s.
 """
 from __future__ import annotations
 
 import csv
 import io
+import json
 import math
 from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -109,3 +124,68 @@ def _to_float(value) -> float:
         if value == "":
             return math.nan
     return float(value)
+
+
+# --- operator alarms (controller.jsonl) -------------------------------------------
+
+ALARM_PRIORITIES = ("high", "medium", "low")    # the controller's; any other is kept as given
+
+
+@dataclass(frozen=True)
+class AlarmEpisode:
+    """One operator alarm from its raise to its clear (rig's clock, s)."""
+
+    name: str
+    priority: str
+    raised_t_s: float
+    cleared_t_s: float | None      # None: still active at the end of the log
+    text: str = ""                 # the raise's
+
+    @property
+    def active_at_end(self) -> bool:
+        return self.cleared_t_s is None
+
+    def duration_s(self, end_s: float | None = None) -> float | None:
+        """cleared - raised; for an episode still active, end_s - raised (None without end_s)."""
+        if self.cleared_t_s is not None:
+            return self.cleared_t_s - self.raised_t_s
+        return None if end_s is None else max(0.0, end_s - self.raised_t_s)
+
+
+def alarm_episodes(controller_log: str | Path) -> list[AlarmEpisode]:
+    """The operator alarm episodes of a controller.jsonl (see the module's docstring).
+    OSError if the file cannot be read; [] when it has no alarm records."""
+    with open(controller_log, "rb") as handle:
+        data = handle.read()
+    return parse_alarm_episodes(data.decode("utf-8", errors="replace"))
+
+
+def parse_alarm_episodes(text: str) -> list[AlarmEpisode]:
+    """The same as alarm_episodes, from the log's text."""
+    if text and not text.endswith("\n"):
+        text = text[: text.rfind("\n") + 1]      # a crashed writer's last line
+    episodes: list[AlarmEpisode] = []
+    active: dict[str, int] = {}                   # name -> index in episodes
+    for line in text.splitlines():
+        if '"alarm"' not in line:
+            continue
+        try:
+            record = json.loads(line)
+        except ValueError:
+            continue
+        if not isinstance(record, dict) or record.get("kind") != "alarm":
+            continue
+        t_s, name, state = record.get("t_s"), record.get("name"), record.get("state")
+        if (not isinstance(t_s, (int, float)) or isinstance(t_s, bool) or not math.isfinite(t_s)
+                or not isinstance(name, str) or not name):
+            continue
+        if state == "raised":
+            if name not in active:
+                active[name] = len(episodes)
+                episodes.append(AlarmEpisode(name, str(record.get("priority") or "?"), float(t_s),
+                                             None, str(record.get("text") or "")))
+        elif state == "cleared" and name in active:
+            index = active.pop(name)
+            e = episodes[index]
+            episodes[index] = AlarmEpisode(e.name, e.priority, e.raised_t_s, float(t_s), e.text)
+    return episodes

@@ -12,6 +12,14 @@ Every number in report.md is computed here from the records, except the
 paper's published figures, which are data (PAPER_TABLE2 below, with its
 source). The findings are templated sentences whose numbers and comparisons
 come from the computed tables.
+
+Operator alarms (the controller's `alarm` records in each session's
+controller.jsonl, paired into episodes by tools.records.alarm_episodes) are
+reported per session and study-wide (`operator_alarms_section`, which the fault
+study's report uses too), and episode by episode in a session's own report.md
+(`build_session_report(session_dir)`, written by `hil session` and rebuilt by
+`hil report SESSION_DIR`). A study or session without alarm records says "no
+operator alarms".
 """
 from __future__ import annotations
 
@@ -23,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from tools.metrics import METRIC_UNITS, metrics_from_trend, summarize
-from tools.records import Trend, read_trend
+from tools.records import ALARM_PRIORITIES, AlarmEpisode, Trend, alarm_episodes, read_trend
 from tools.scenario import Scenario, ScenarioError, parse_scenario
 
 # --- the paper's published figures ------------------------------------------------
@@ -433,6 +441,7 @@ def build_report(study_dir: str | Path, draw: bool = True) -> Path:
     lines += _findings_section(groups, records)
     lines += _figures_section(groups, figure_links)
     lines += _differences_section(records)
+    lines += operator_alarms_section([(r.name, session_alarms(r.folder), False) for r in records])
     lines += _run_section(info, records)
     out = study_dir / "report.md"
     out.write_text("\n".join(lines).rstrip("\n") + "\n", encoding="utf-8")
@@ -1215,3 +1224,175 @@ def _hms(seconds: float) -> str:
     hours, rest = divmod(seconds, 3600)
     minutes, secs = divmod(rest, 60)
     return f"{hours} h {minutes:02d} min {secs:02d} s" if hours else f"{minutes} min {secs:02d} s"
+
+
+# --- operator alarms ------------------------------------------------------------------
+
+NO_ALARMS = "no operator alarms"
+
+
+def session_alarms(folder: Path | None) -> list[AlarmEpisode] | None:
+    """The alarm episodes of a session folder's controller.jsonl (None: no readable log)."""
+    if folder is None:
+        return None
+    try:
+        return alarm_episodes(Path(folder) / "controller.jsonl")
+    except OSError:
+        return None
+
+
+def _priorities(episodes: list[AlarmEpisode]) -> list[str]:
+    """The controller's priorities, then any other seen, in the order seen."""
+    others = [e.priority for e in episodes if e.priority not in ALARM_PRIORITIES]
+    return list(ALARM_PRIORITIES) + list(dict.fromkeys(others))
+
+
+def _cell(text: str) -> str:
+    return str(text).replace("|", "/").replace("\n", " ")
+
+
+def alarm_episode_table(episodes: list[AlarmEpisode] | None, end_s: float | None = None) -> list[str]:
+    """One row per alarm episode: name, priority, raised at, cleared at (or still active
+    at end), duration (to end_s, the session's end, for one still active), the raise's text."""
+    if episodes is None:
+        return ["No controller.jsonl: the operator alarms are not recorded.", ""]
+    if not episodes:
+        return ["No operator alarms (controller.jsonl has no `alarm` record).", ""]
+    lines = ["| alarm | priority | raised at s | cleared at s | duration s | text |",
+             "|---|---|---|---|---|---|"]
+    for e in episodes:
+        duration = e.duration_s(end_s)
+        if e.active_at_end:
+            cleared = "still active at end"
+            duration_text = "-" if duration is None else f"≥ {duration:g} (to the end)"
+        else:
+            cleared, duration_text = f"{e.cleared_t_s:g}", f"{duration:g}"
+        lines.append(f"| {_cell(e.name)} | {_cell(e.priority)} | {e.raised_t_s:g} | {cleared} | "
+                     f"{duration_text} | {_cell(e.text) or '-'} |")
+    return lines + [""]
+
+
+def operator_alarms_section(sessions: list[tuple[str, list[AlarmEpisode] | None, bool]],
+                            heading: str = "## Operator alarms") -> list[str]:
+    """Per session (name, episodes or None for no controller.jsonl, whether it is a
+    fault-free baseline), the alarms raised by priority; and study-wide, each alarm's
+    count. A study without any says so."""
+    lines = [heading, "",
+             "The controller's operator alarms: the `alarm` records of each session's "
+             "controller.jsonl, an episode from a raise to its clear (tools/records.py "
+             "`alarm_episodes`); each session's own report.md lists them one by one. The pump's "
+             "own alarms (events.jsonl) are not counted here.", ""]
+    known = [(n, e, b) for n, e, b in sessions if e is not None]
+    missing = [n for n, e, _ in sessions if e is None]
+    every = [x for _, e, _ in known for x in e]
+    if not every:
+        lines.append(f"**No operator alarms** in any of the {len(known)} sessions with a "
+                     f"controller.jsonl (none has an `alarm` record)"
+                     + (f"; {len(missing)} without one: {', '.join(missing)}" if missing else "") + ".")
+        return lines + [""]
+    baselines = any(b for _, _, b in sessions)
+    priorities = _priorities(every)
+    with_alarms = sum(1 for _, e, _ in known if e)
+    lines += [f"{len(every)} alarms raised in {with_alarms} of {len(known)} sessions"
+              + (f" ({len(missing)} without a controller.jsonl)" if missing else "") + ".", "",
+              "Alarms by session:", "",
+              "| session | " + " | ".join(priorities) + " | raised | still active at end |",
+              "|---|" + "---|" * (len(priorities) + 2)]
+    for name, episodes, baseline in sessions:
+        label = name + (" (baseline)" if baseline else "")
+        if episodes is None:
+            lines.append(f"| {label} | " + " | ".join("-" for _ in priorities)
+                         + " | no controller.jsonl | - |")
+            continue
+        counts = [sum(1 for e in episodes if e.priority == p) for p in priorities]
+        active = sum(e.active_at_end for e in episodes)
+        lines.append(f"| {label} | " + " | ".join(str(c) for c in counts) + " | "
+                     + (str(len(episodes)) if episodes else NO_ALARMS) + f" | {active} |")
+    lines += ["", "Alarms study-wide:", ""]
+    header = ["alarm", "priority", "raised", "sessions", "still active at end"]
+    if baselines:
+        header[2:3] = ["raised in fault sessions", "raised in baselines"]
+    lines += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    names = sorted({e.name for e in every})
+    for alarm in names:
+        these = [(e, b) for _, episodes, b in known for e in episodes if e.name == alarm]
+        seen = ", ".join(p for p in priorities if any(e.priority == p for e, _ in these))
+        sessions_with = sum(1 for _, episodes, _ in known if any(e.name == alarm for e in episodes))
+        counts = ([str(sum(1 for _, b in these if not b)), str(sum(1 for _, b in these if b))]
+                  if baselines else [str(len(these))])
+        lines.append(f"| {_cell(alarm)} | {seen} | " + " | ".join(counts)
+                     + f" | {sessions_with} | {sum(e.active_at_end for e, _ in these)} |")
+    return lines + [""]
+
+
+# --- a session's own report -----------------------------------------------------------
+
+SESSION_METRICS = ("IAE", "MDPE", "MDAPE", "WOBBLE", "TV", "Q", "TT", "BIS_NADIR", "ST20")
+
+
+def _session_end(folder: Path) -> dict | None:
+    end, _ = _read_events(folder / "events.jsonl")
+    return end
+
+
+def build_session_report(session_dir: str | Path) -> Path:
+    """Write session_dir/report.md from the session's record alone (scenario.toml,
+    trend.csv, events.jsonl, controller.jsonl); return its path. What cannot be read
+    is said, never a reason to fail."""
+    folder = Path(session_dir)
+    scenario, problems = None, []
+    try:
+        scenario = parse_scenario((folder / "scenario.toml").read_text(encoding="utf-8"),
+                                  source=str(folder / "scenario.toml"))
+    except (OSError, ScenarioError) as error:
+        problems.append(f"scenario.toml: {error}")
+    end = _session_end(folder)
+    name = scenario.name if scenario is not None else folder.name
+    lines = [f"# Session {name}", ""]
+    if scenario is not None and scenario.description:
+        lines += [scenario.description + ".", ""]
+    if end is None:
+        lines.append("- Status: unknown (no session_end in events.jsonl: interrupted or still running).")
+    else:
+        wall = end.get("wall_s")
+        lines.append(f"- Status: {end.get('status', 'unknown')}"
+                     + (f", {wall:.1f} s wall" if isinstance(wall, (int, float)) else "") + ".")
+        problems += [str(p) for p in end.get("problems", [])]
+    if scenario is not None:
+        s = scenario
+        patient = f"table patient {s.patient.table}" if s.patient.table is not None else s.patient.kind
+        lines.append(f"- {s.duration_s:g} s simulated ({s.phase}); {s.algorithm.name} on {patient}; "
+                     f"{s.pump.face} pump, {s.bis.mode} BIS, {s.clock.mode} clock; seed {s.seed}.")
+        for i, event in enumerate(s.events):
+            params = ", ".join(f"{k} = {v}" for k, v in event.params)
+            lines.append(f"- Fault e{i}: `{event.kind}` at {event.t_s:g} s" + (f" ({params})" if params else "")
+                         + ".")
+    lines += [f"- Problem: {p}" for p in problems]
+    lines.append("")
+
+    lines += ["## Figures of merit", "",
+              "Recomputed from trend.csv (tools/metrics.py): the measured BIS, the delivered rate; "
+              "IAE in BIS·s, TV in mg/min, Q in mg, times in s from the phase's start.", ""]
+    try:
+        per_phase = metrics_from_trend(folder / "trend.csv",
+                                       target=scenario.target_bis if scenario is not None else 50.0)
+    except (OSError, ValueError) as error:
+        per_phase = {}
+        lines += [f"No figures of merit: trend.csv: {error}.", ""]
+    if per_phase:
+        lines += ["| phase | " + " | ".join(SESSION_METRICS) + " |",
+                  "|---|" + "---|" * len(SESSION_METRICS)]
+        for phase, values in per_phase.items():
+            lines.append(f"| {phase} | " + " | ".join(fmt(values.get(m), m) for m in SESSION_METRICS) + " |")
+        lines.append("")
+
+    lines += ["## Operator alarms", "",
+              "The controller's `alarm` records in controller.jsonl (rig's clock, s), one row per "
+              "episode from its raise to its clear.", ""]
+    lines += alarm_episode_table(session_alarms(folder),
+                                 scenario.duration_s if scenario is not None else None)
+    if (folder / "session.png").exists():
+        lines += ["## BIS and infusion", "", "![BIS and infusion rate](session.png)", ""]
+    out = folder / "report.md"
+    out.write_text("\n".join(lines).rstrip("\n") + "\n", encoding="utf-8")
+    return out
