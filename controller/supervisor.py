@@ -40,8 +40,10 @@ default):
 3. A pump alarm (or an EMCY) stops rate increases: while one is active the
    rate is capped at the last accepted rate (the rate decided at the newest
    tick with no alarm active that is no later than the pump was last heard),
-   or at 0 for `zero_rate_alarms` ("alarm_cap"). `advisory_alarms` (near
-   empty, battery low) are told to the operator and change no rate.
+   or at 0 for `zero_rate_alarms` ("alarm_cap"): the pump has stopped itself,
+   and while it is stopped the samples are not fed (the algorithm keeps its
+   state and goes on from it when the pump can run again). `advisory_alarms`
+   (near empty, battery low) are told to the operator and change no rate.
 4. A pump not heard for `pump_silent_after_s` is silent: rates are capped at
    the last accepted rate and the loop is asked to re-initialise it, at once
    and every `reinitialise_every_s` ("pump_silent", alarm pump_lost).
@@ -408,6 +410,10 @@ class Supervisor:
         self._clear("bis_lost", t_s)
         if self._bis_state in ("manual_start", "restarting"):
             return SampleCheck(t_s, False, ("manual" if self._bis_state == "manual_start" else "restarting",), age)
+        if self._pump_stopped:
+            # the pump stopped itself (occlusion, empty, ...): not a cap to learn from; the
+            # algorithm is kept as it was and goes on from there when the pump can run again
+            return SampleCheck(t_s, False, ("pump_stopped",), age)
         if self._bis_state in ("fallback", "manual", "resuming"):
             if self._bis_state != "resuming":
                 self._pending_changes.append("bis_returned")
@@ -648,9 +654,14 @@ class Supervisor:
             self._pending_alarms.append(alarm)
 
     @property
+    def _pump_stopped(self) -> bool:
+        return bool(self._alarms & set(self.settings.zero_rate_alarms))
+
+    @property
     def algorithm_in_control(self) -> bool:
-        """The algorithm's output is what goes out (not a hold, fallback, manual, resume wait)."""
-        return self._bis_state == "ok"
+        """The algorithm's output is what goes out (not a hold, fallback, manual, resume wait,
+        nor a pump that stopped itself)."""
+        return self._bis_state == "ok" and not self._pump_stopped
 
     @property
     def active_alarms(self) -> dict[str, OperatorAlarm]:

@@ -243,7 +243,7 @@ def test_the_bis_stale_fault_file_writes_down_its_outcome():
     scenario = load_scenario(FAULTS_DIR / "bis-stale.toml")
     (event,) = scenario.events
     assert (event.kind, event.t_s, event.end_s) == ("bis_stale", 450.0, 570.0)
-    assert (scenario.patient.table, scenario.induction_s, scenario.duration_s) == (13, 420, 600)
+    assert (scenario.patient.table, scenario.induction_s, scenario.duration_s) == (13, 420, 1050)
     x = event.expect
     assert (x.detected_by, x.within_s, x.decision, x.pump_state, x.recovered_within_s, x.record_complete) == (
         "controller", 15, "fallback", "infusing", 20, True)

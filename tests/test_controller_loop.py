@@ -704,8 +704,10 @@ def test_can_emcy_is_logged_and_caps_at_once():
     sim = run_can(world)
     rates = dict(sim.pump.commands)
     assert rates[3] == 13.0 and rates[4] == 0.0      # the EMCY arrives before TPDO3 shows it
-    assert rates[5] == 15.0                          # flags clear (the fake's TPDO3 never showed it)
-    assert rates[6] == 15.0                          # unknown EMCY: no increase that tick
+    # flags clear at 5 (the fake's TPDO3 never showed it): the sample of 5 came while the pump
+    # was stopped and was not fed, so the rate of before the stop (14) goes out
+    assert rates[5] == 14.0
+    assert rates[6] == 14.0                          # unknown EMCY: no increase that tick
     records = sim.records
     emcy = [r for r in records if r["kind"] == "emcy"]
     assert [(r["t_s"], r["code_hex"]) for r in emcy] == [(4.0, "0xFF01"), (6.0, "0x8210")]

@@ -20,7 +20,7 @@ from tools.cli import main
 from tools.fault_study import (BASELINE_PREFIX, CONTROLLERS, FAULTS_DIR, PATIENTS, QUICK_FAULTS,
                                baseline_scenarios, baseline_session, bis_loss_scenario,
                                build_fault_report, fault_scenario_files, fault_study_scenarios,
-                               load_fault_scenario, study_session)
+                               load_fault_scenario, quick_timeline, study_session)
 from tools.faults_check import check_expectations
 from tools.records import TREND_COLUMNS, read_trend
 from tools.scenario import builtin_scenarios, load_scenario, parse_scenario, scenario_to_toml
@@ -65,7 +65,8 @@ def test_every_fault_kind_has_a_fault_scenario_with_its_expected_outcome():
         scenario = load_fault_scenario(path)
         text = path.read_text()
         assert "# Expected:" in text, f"{path.name}: the expected outcome is explained in a comment"
-        assert scenario.clock.mode == "lockstep" and scenario.duration_s <= 600
+        assert scenario.clock.mode == "lockstep" and scenario.duration_s <= 1100
+        assert scenario.duration_s >= max(e.t_s for e in scenario.events) + 600   # the patient window
         for event in scenario.events:
             kinds.add(event.kind)
             assert event.expect.record_complete is True
@@ -233,13 +234,14 @@ def _expected(trend: dict, start: float, end: float) -> dict:
 
 def test_the_patient_window_numbers_are_the_trends(tmp_path):
     study_dir = tmp_path / "study"
-    # occlusion in a session long enough for the whole 600 s; sensor-off as the files are (570 s)
-    long = replace(load_fault_scenario(FAULTS_DIR / "occlusion.toml"), maintenance_s=900.0)
-    cases = {"occlusion": (study_session(long, "occlusion", "amcnfc", 13), 450.0, 1050.0),
-             "sensor-off": (study_session(load_fault_scenario(FAULTS_DIR / "sensor-off.toml"),
+    # occlusion as the file is (the whole 600 s); sensor-off and can-frame-loss as the quick
+    # study cuts them (570 s)
+    cases = {"occlusion": (study_session(load_fault_scenario(FAULTS_DIR / "occlusion.toml"), "occlusion",
+                                         "amcnfc", 13), 450.0, 1050.0),
+             "sensor-off": (study_session(quick_timeline(load_fault_scenario(FAULTS_DIR / "sensor-off.toml")),
                                           "sensor-off", "pid", 9), 450.0, 570.0),
-             "can-frame-loss": (study_session(load_fault_scenario(FAULTS_DIR / "can-frame-loss.toml"),
-                                              "can-frame-loss", "event-pid", 9), 450.0, 570.0)}
+             "can-frame-loss": (study_session(quick_timeline(load_fault_scenario(
+                 FAULTS_DIR / "can-frame-loss.toml")), "can-frame-loss", "event-pid", 9), 450.0, 570.0)}
     expected = {}
     for fault, (scenario, start, end) in cases.items():
         with_fault = _synthetic_trend(int(scenario.duration_s), 0.0, 50.0)
@@ -385,9 +387,12 @@ def test_the_patient_tables_are_the_records_and_the_baseline_is_the_session_with
             assert float(row["drug without the fault mg"]) == pytest.approx(want["drug"], abs=0.05)
             assert int(row["outside 40-60 without the fault s"]) == want["outside"]
         assert "so the window is 120 s of the 600 s" in report[report.index(f"## {fault}"):]
-    # the occlusion stops the pump for most of its 30 s: less drug than without it
+    # the occlusion stops the pump for most of its 30 s; the controller keeps its state while
+    # the pump is stopped and goes on from it: the patient stays in the band, the drug close
+    # to the baseline's (the line's release gives back some of what was held)
     occlusion = {r[0]: r for r in tables(report, "## occlusion")[PATIENT_TABLE][1:]}
-    assert all(float(occlusion[LABELS[a]][8]) < 0 for a in CONTROLLERS)
+    assert all(int(occlusion[LABELS[a]][3]) == 0 and abs(float(occlusion[LABELS[a]][8])) < 5.0
+               for a in CONTROLLERS)
     png = out / "figures" / "fault-occlusion.png"
     assert png.read_bytes().startswith(PNG_SIGNATURE)
     assert "(`occlusion-amcnfc-p13` and `" in report       # the representative session

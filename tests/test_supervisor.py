@@ -214,8 +214,11 @@ def test_the_controller_acknowledges_its_own_comms_alarm_not_an_occlusion():
     feed_tick(sup, 0, 20.0)
     acks = [feed_tick(sup, t, 20.0, heard(t, alarms={"comms_lost"})).acknowledge for t in range(1, 12)]
     assert acks == [True, False, False, False, False, True, False, False, False, False, True]
-    assert not any(feed_tick(sup, t, 20.0, heard(t, alarms={"occlusion"})).acknowledge
-                   for t in range(12, 20))
+    decisions = []
+    for t in range(12, 20):              # the pump stopped itself: its samples are not fed
+        assert sup.check_sample(good(t), t).reasons == (() if t == 12 else ("pump_stopped",))
+        decisions.append(sup.decide(t, None, heard(t, alarms={"occlusion"})))
+    assert not any(d.acknowledge for d in decisions) and all(d.rate_mg_min == 0.0 for d in decisions)
 
 
 # -- rule 4: a silent pump ---------------------------------------------------------------------

@@ -96,7 +96,8 @@ from pathlib import Path
 
 import numpy as np
 
-from tools.faults_check import CheckResult, FaultOutcome, check_outcome, fault_outcomes
+from tools.faults_check import (WINDOW_AFTER_S, CheckResult, FaultOutcome, check_outcome, fault_outcomes,
+                                rate_quantum_mg_min)
 from tools.metrics import sampling_period_s
 from tools.records import read_trend
 from tools.scenario import (AlgorithmSpec, PatientSpec, Scenario, ScenarioError, derive_seed,
@@ -110,6 +111,7 @@ CONTROLLER_LABELS = {"amcnfc": "AMCNFC", "pid": "PID", "event-pid": "event-PID"}
 PATIENTS = (13, 9)                 # the nominal patient and the paper's most sensitive one
 QUICK_FAULTS = ("bis-unplugged", "can-frame-loss", "occlusion")
 QUICK_PATIENTS = (13,)
+QUICK_AFTER_S = 120.0              # the quick study's sessions end this long after a fault begins
 ONE_OFF_SPAN_S = 30.0
 AFTER_SPAN_S = 60.0
 FACES = ("can", "serial")
@@ -191,6 +193,18 @@ def study_session(base: Scenario, fault: str, algorithm: str, patient: int,
         source=base.source)
 
 
+def quick_timeline(scenario: Scenario) -> Scenario:
+    """The quick study's session: the fault file's, ended QUICK_AFTER_S after its last fault
+    begins (or WINDOW_AFTER_S after it ends, if later), not the 10 minutes the full study judges
+    the patient over (the report says the window is shorter)."""
+    ends = [max(e.t_s + QUICK_AFTER_S, (e.end_s or e.t_s) + WINDOW_AFTER_S) for e in scenario.events]
+    end_s = math.ceil(max(ends)) if ends else scenario.duration_s
+    maintenance_s = end_s - scenario.induction_s
+    if scenario.phase == "induction" or not 0 < maintenance_s < scenario.maintenance_s:
+        return scenario
+    return replace(scenario, maintenance_s=maintenance_s)
+
+
 def fault_study_scenarios(quick: bool = False, folder: str | Path | None = None,
                           controllers=CONTROLLERS, patients=None) -> list[Scenario]:
     """Every fault scenario x face x controller x patient, in report order (fault, face:
@@ -211,6 +225,8 @@ def fault_study_scenarios(quick: bool = False, folder: str | Path | None = None,
             raise ScenarioError(f"{path}: a fault scenario's name may not start with "
                                 f"{BASELINE_PREFIX!r}, the study's fault-free baselines' prefix")
         base = load_fault_scenario(path)
+        if quick:
+            base = quick_timeline(base)
         for face in scenario_faces(base):
             if face != base.pump.face and f"{path.stem}-{face}" in stems:
                 raise ScenarioError(f"{path}: a BIS-loss fault also runs on the {face} pump face as "
@@ -604,7 +620,7 @@ def load_session_rows(name: str, folder: Path | None, entry: dict | None,
         t0, t1 = _fault_span(scenario, outcome)
         during = _window(trend, t0, t1)
         after = _window(trend, t1, min(t1 + AFTER_SPAN_S, scenario.duration_s))
-        checks = check_outcome(event, outcome) if event.expect is not None else []
+        checks = check_outcome(event, outcome, rate_quantum_mg_min(scenario)) if event.expect is not None else []
         bis_events = None
         if bis_loss_event(event):
             later = [e.t_s for e in scenario.events[outcome.index + 1:] if e.t_s > event.t_s]

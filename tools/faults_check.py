@@ -324,14 +324,18 @@ def _outcome(scenario: Scenario, record: Record, index: int) -> FaultOutcome:
 
 # --- checking ---------------------------------------------------------------------------
 
+def rate_quantum_mg_min(scenario: Scenario) -> float:
+    """One step of the scenario's pump rate resolution, in mg/min."""
+    return scenario.pump.rate_resolution_ml_h * scenario.pump.concentration_mg_ml / 60.0
+
+
 def check_expectations(scenario: Scenario, session_dir: Path) -> list[CheckResult]:
     """One CheckResult per expected item of every scenario event with an `expect`."""
     record = read_record(session_dir)
-    quantum = scenario.pump.rate_resolution_ml_h * scenario.pump.concentration_mg_ml / 60.0
     results = []
     for index, event in enumerate(scenario.events):
         if event.expect is not None:
-            results += check_outcome(event, _outcome(scenario, record, index), quantum)
+            results += check_outcome(event, _outcome(scenario, record, index), rate_quantum_mg_min(scenario))
     return results
 
 
