@@ -1,7 +1,9 @@
 """The virtual BIS monitor's wire face: its serial port, in binary or ASCII mode
 (protocol/spec/bis.md).
 
-The face sits on a pseudo-terminal (emulators/pty_port.py `PtyPort`) and
+The face sits on a pseudo-terminal (emulators/pty_port.py `PtyPort`) or an
+existing serial device (emulators/serial_device.py `SerialDevicePort`: a USB
+adapter, one end of a null-modem pair), paced at the line rate in realtime, and
 turns the measuring model's readings (emulators/bis_model.py `BisReading`)
 into what a real monitor sends. It follows the rig's face interface
 (emulators/faces.py): `fds()`, `service(t_s)` (answer host commands at once),
@@ -54,8 +56,9 @@ Readers coming and going: a real monitor cannot see a host close its port
 drops what is written while nobody has it open and flushes what a reader
 left unread, so a reader that opens the port gets the stream from the next
 sample on, and asking again (SEND_PROCESSED_VARS, `D`) is harmless (ACK,
-headers again). Opening and closing of the port, output started/stopped,
-refused requests and bad input are reported with `link.event`.
+headers again). Opening and closing of the port (on a pty; a serial device,
+like the real monitor, cannot tell), output started/stopped, refused requests
+and bad input are reported with `link.event`.
 
 Fault injection: `lose_next_samples(n)`: the next n due samples are lost on
 the line (not written; in binary their sequence numbers are used up).

@@ -55,6 +55,15 @@ a write that does not fit is dropped whole (`stats.dropped_overflow_bytes`),
 as a real host's receive buffer overruns and loses the newest bytes. Whole
 frames are kept or lost; only a write larger than the whole room can be cut.
 
+Line rate: with a `pacer` (emulators/line_pacing.py `LinePacer`; the rig
+gives its ports one in realtime, none in lockstep) the bytes reach the host at
+the line's pace, 10 bits a byte at the baud rate: a `write` hands over what
+the line has carried by then (the first byte at once) and keeps the rest in
+the pending bytes, which `service` pushes as it falls due; `tx_due_s()` says
+when the next piece is due, for the caller's event loop. Without one, bytes
+go out as fast as the reader takes them (tests, lockstep). The pending bytes
+and their bound are the same for both reasons to wait (the line, a slow reader).
+
 Capture: `capture_path` receives every byte the device wrote, delivered or
 dropped (what a sniffer on the device's transmit line would record; it does
 not depend on when readers come and go, so a lockstep run's capture is
@@ -70,6 +79,8 @@ import termios
 import tty
 from dataclasses import dataclass
 from pathlib import Path
+
+from emulators.line_pacing import LinePacer
 
 DEFAULT_MAX_PENDING_BYTES = 4096
 _READ_CHUNK = 65536
@@ -116,11 +127,13 @@ class PtyPort:
 
     def __init__(self, link_path: str | os.PathLike, *, capture_path: str | os.PathLike | None = None,
                  capture_rx_path: str | os.PathLike | None = None,
-                 max_pending_bytes: int = DEFAULT_MAX_PENDING_BYTES):
+                 max_pending_bytes: int = DEFAULT_MAX_PENDING_BYTES, pacer: LinePacer | None = None):
         if not isinstance(max_pending_bytes, int) or max_pending_bytes < 0:
             raise ValueError(f"max_pending_bytes must be an integer >= 0, got {max_pending_bytes!r}")
         self.link_path = Path(link_path)
         self.max_pending_bytes = max_pending_bytes
+        self.pacer = pacer
+        self._reader_full = False         # the last paced write met a full kernel queue
         self.stats = PtyStats()
         self._pending = bytearray()
         self._closed = False
@@ -213,6 +226,8 @@ class PtyPort:
         self.stats.detaches += 1
         self.stats.dropped_overflow_bytes += len(self._pending)
         self._pending.clear()
+        if self.pacer is not None:
+            self.pacer.reset()
         try:
             _set_raw(self._hold)                           # a client may have changed it
             termios.tcflush(self._hold, termios.TCIFLUSH)  # what the last reader left unread
@@ -256,7 +271,7 @@ class PtyPort:
             self._pending += data
             self._flush_pending()
             return len(data)
-        sent = self._os_write(data)
+        sent = self._line_write(data)
         rest = len(data) - sent
         if rest == 0:
             return sent
@@ -264,6 +279,8 @@ class PtyPort:
             self._pending += data[sent:]
             return len(data)
         self._drop_overflow(rest)
+        if self.pacer is not None:
+            self.pacer.reset()
         return sent
 
     def _drop_overflow(self, n: int) -> None:
@@ -282,13 +299,34 @@ class PtyPort:
         self.stats.bytes_written += n
         return n
 
+    def _line_write(self, data) -> int:
+        """Write what the line has carried by now (all of it without a pacer)."""
+        pacer = self.pacer
+        if pacer is None:
+            return self._os_write(data)
+        n = pacer.allowance(len(data))
+        sent = self._os_write(data[:n]) if n else 0
+        pacer.sent(sent, len(data) - sent)
+        self._reader_full = sent < n
+        return sent
+
     def _flush_pending(self) -> None:
-        n = self._os_write(self._pending)
+        n = self._line_write(self._pending)
         del self._pending[:n]
+
+    def tx_due_s(self) -> float | None:
+        """Wall seconds until the pacer lets the next piece of the pending bytes go (0: now;
+        None: nothing waits for the line, or no pacer). Bytes that wait for a slow reader
+        have no due time (the event loop would spin on them): they go at the port's next
+        call, as without a pacer."""
+        if self.pacer is None or not self._pending or self._reader_full:
+            return None
+        return self.pacer.due_in(len(self._pending))
 
     @property
     def pending_bytes(self) -> int:
-        """Bytes waiting in the port for a slow reader (never above max_pending_bytes)."""
+        """Bytes waiting in the port for the line (a pacer) or a slow reader (never above
+        max_pending_bytes)."""
         return len(self._pending)
 
     def read_available(self, max_bytes: int = _READ_CHUNK) -> bytes:

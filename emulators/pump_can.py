@@ -3,14 +3,23 @@
 The object dictionary is protocol/pump.eds, the behaviour protocol/spec/canopen-pump.md.
 The face sits on the shared pump model (emulators/pump_model.py) and runs in
 the rig's single loop: no Notifier, no thread, no sleep, and nothing from
-canopen that runs on the wall clock. The rig calls, per tick (emulators/rig.py):
+canopen that runs on the wall clock. It is a CANopen SYNC consumer: every SYNC
+it receives on the COB-ID of 0x1005, whoever produced it, is answered at once
+(the last RPDO1 applied, EMCY for alarm changes, then TPDO1-3 by their
+transmission types), one set per SYNC. The rig calls (emulators/rig.py):
 
     face.service(t_s)        # whenever input may be there: drain bus.recv(0), dispatch
-    face.on_sync(t_s)        # right after the rig sent SYNC: EMCY changes, TPDOs, heartbeat
-    face.apply_pending(t_s)  # after the barrier (or the realtime tick): the cycle's RPDO goes to the pump model
+                             # (a SYNC among the frames is answered there and then)
+    face.on_sync(t_s)        # the rig's own SYNC, just sent on the bus the face shares (which
+                             # does not echo it): answered as a received one, then tick(t_s)
+    face.tick(t_s)           # a tick with no SYNC of the rig's (`hil rig --no-sync`): EMCY for
+                             # alarm changes, then timers(t_s)
+    face.timers(t_s)         # at next_timer_s(): the producer heartbeat, the SYNC watch (0x1006)
+    face.apply_pending(t_s)  # the rig as SYNC producer, after the barrier (or the realtime tick):
+                             # the cycle's RPDO goes to the pump model, in force from t_s
 
-canopen's LocalNode gives the SDO server and the data store; NMT, heartbeat
-(producer and consumer), PDOs and EMCY are done here in simulation time.
+canopen's LocalNode gives the SDO server and the data store; NMT, SYNC,
+heartbeat (producer and consumer), PDOs and EMCY are done here in simulation time.
 Reads of manufacturer objects return the pump's live values (read callback);
 writes are checked against the EDS limits and the spec's rules (LocalNode
 does not) and refused with the spec's abort codes, never clamped.
@@ -166,11 +175,13 @@ class _Layout:
 
 @dataclasses.dataclass(frozen=True)
 class _CommParameters:
-    """What on_sync and the heartbeat consumer read of the object dictionary every tick."""
+    """What the SYNC answer, the timers and the heartbeat consumer read of the object
+    dictionary every tick."""
 
     tpdos: tuple          # (cob_id, every_n_syncs, layout, value getters) of each enabled TPDO
     heartbeat_ms: int     # 0x1017, the producer heartbeat time
     consumer_entry: int   # 0x1016:1, the watched node << 16 | time_ms
+    sync_cycle_us: int    # 0x1006, the communication cycle period (0: SYNC not watched)
 
 
 def _bits(flags: int):
@@ -206,8 +217,7 @@ class CanopenPumpFace:
         self.node.add_write_callback(self._drop_comm_parameters)
         self.node.add_write_callback(self._on_write)
         self.network.subscribe(pp.NMT_COB_ID, self._on_nmt)
-        self.network.subscribe(pp.SYNC_COB_ID, self._on_sync_frame)
-        self.network.subscribe(pp.TIME_COB_ID, self._on_time_frame)
+        self.network.subscribe(pp.TIME_COB_ID, self._on_time_frame)   # SYNC: at 0x1005's, _resubscribe
         self._rpdo_layout = _Layout(self.od, pp.RPDO1_MAPPING)
         self._tpdo_layouts = [_Layout(self.od, index) for index in pp.TPDO_MAPPING]
         self._boot_config = pump.config
@@ -215,7 +225,8 @@ class CanopenPumpFace:
         self.stats = {key: 0 for key in (
             "frames", "sdo_requests", "nmt", "rpdo", "rpdo_short", "rpdo_ignored",
             "heartbeats_rx", "sync_rx", "time_rx", "malformed", "ignored", "errors", "bus_errors",
-            "emcy_tx", "tpdo_tx", "heartbeats_tx", "boots", "setpoints_refused", "starts_refused")}
+            "emcy_tx", "tpdo_tx", "heartbeats_tx", "boots", "setpoints_refused", "starts_refused",
+            "sync_lost")}
         self.state = pp.NMT_PRE_OPERATIONAL
         self._now_s = t_s
         self._closed = False
@@ -248,21 +259,35 @@ class CanopenPumpFace:
             if live and not self._closed:
                 self._dispatch(msg)
 
-    def on_sync(self, t_s: float) -> None:
-        """SYNC was just sent for t_s: EMCY for alarm changes, TPDOs (status at t_s), heartbeat."""
+    def on_sync(self, t_s: float, data: bytes = b"") -> None:
+        """The caller (the rig's SYNC producer) has just sent SYNC on the bus this face shares:
+        a bus does not echo a node its own frames, so it is handed over here and answered as any
+        SYNC received (on 0x1005's COB-ID only), then the tick boundary (tick)."""
         self._now_s = t_s
         if self._closed or not self._alive(t_s):
             return
-        self._sync_count += 1
+        self._deliver(pp.SYNC_COB_ID, bytes(data), t_s)
+        self.tick(t_s)
+
+    publish = on_sync   # the Face protocol's name for the tick boundary
+
+    def tick(self, t_s: float) -> None:
+        """A tick boundary of the rig's: alarm changes by EMCY (none left if a SYNC has just
+        reported them), then the timers that are due."""
+        self._now_s = t_s
+        if self._closed or not self._alive(t_s):
+            return
         if self.state != pp.NMT_STOPPED:
             self._send_alarm_changes()
+        self.timers(t_s)
+
+    def timers(self, t_s: float) -> None:
+        """What is due at bus time t_s (see next_timer_s): the producer heartbeat (0x1017),
+        the SYNC watch (0x1006)."""
+        self._now_s = t_s
+        if self._closed or not self._alive(t_s):
+            return
         comm = self._comm or self._comm_parameters()
-        if self.state == pp.NMT_OPERATIONAL:
-            for cob_id, every, layout, getters in comm.tpdos:
-                if self._sync_count % every:
-                    continue
-                self._send(cob_id, layout.encode([value() for value in getters]))
-                self.stats["tpdo_tx"] += 1
         period_ms = comm.heartbeat_ms
         if period_ms and (self._next_heartbeat_s is None or t_s >= self._next_heartbeat_s - _EPS_S):
             self._send(pp.HEARTBEAT_COB_BASE + self.node_id, bytes([self.state]))
@@ -272,8 +297,31 @@ class CanopenPumpFace:
             self._next_heartbeat_s = base + period_s
             if self._next_heartbeat_s <= t_s + _EPS_S:    # fell behind: restart the phase
                 self._next_heartbeat_s = t_s + period_s
+        deadline = self._sync_deadline_s(comm)
+        if deadline is not None and t_s >= deadline - _EPS_S:
+            self._sync_lost = True
+            self.stats["sync_lost"] += 1
+            self._emcy(pp.EMCY_SYNC_LOST, self._reported_flags)
+            self.link.event("can_sync_lost", cycle_us=comm.sync_cycle_us, last_sync_s=self._last_sync_s)
 
-    publish = on_sync   # the Face protocol's name for the tick boundary
+    def next_timer_s(self) -> float | None:
+        """The bus time of the next timer (heartbeat, SYNC watch) after the last call; None if
+        none is set. A heartbeat due "at the next call" (after boot-up or a write of 0x1017)
+        waits for the rig's next tick."""
+        if self._closed or not self.pump.powered:
+            return None
+        comm = self._comm or self._comm_parameters()
+        due = self._next_heartbeat_s if comm.heartbeat_ms else None
+        deadline = self._sync_deadline_s(comm)
+        if deadline is not None and (due is None or deadline < due):
+            due = deadline
+        return due
+
+    def _sync_deadline_s(self, comm: _CommParameters) -> float | None:
+        if (not comm.sync_cycle_us or self._last_sync_s is None or self._sync_lost
+                or self.state == pp.NMT_STOPPED):
+            return None
+        return self._last_sync_s + pp.SYNC_TIMEOUT_CYCLES * comm.sync_cycle_us / 1e6
 
     def apply_pending(self, t_s: float) -> None:
         """The RPDO received in this cycle: command-word edges, then the setpoint."""
@@ -343,8 +391,10 @@ class CanopenPumpFace:
         self._setpoint_refused = False
         self._last_setpoint = None        # (raw as received, rate_set_ml_h it gave)
         self._reported_flags = 0          # EMCY baseline: every present alarm is reported again
-        self._sync_count = 0
-        self._next_heartbeat_s = None     # first heartbeat at the next SYNC
+        self._sync_count = 0              # SYNCs received since boot-up
+        self._last_sync_s = None          # SYNC watch (0x1006): starts with the first one received
+        self._sync_lost = False
+        self._next_heartbeat_s = None     # first heartbeat at the rig's next tick
         self._monitoring = False          # consumer heartbeat: starts with the first one received
         self._comm = None                 # the object dictionary was reset: read it again
         self._resubscribe()
@@ -388,6 +438,7 @@ class CanopenPumpFace:
         self.state = state
         if state == pp.NMT_STOPPED:
             self._stop_monitoring()
+            self._stop_sync_watch()
         self.link.event("can_nmt_state", state=state)
         if state == pp.NMT_OPERATIONAL:
             self.link.host_took_control()
@@ -411,6 +462,14 @@ class CanopenPumpFace:
                 del self.node.data_store[index]
         self._boot(self._now_s)
 
+    def _stop_sync_watch(self) -> None:
+        """The SYNC watch starts again with the next SYNC (a loss reported is cleared)."""
+        self._last_sync_s = None
+        if self._sync_lost:
+            self._sync_lost = False
+            if self.state != pp.NMT_STOPPED:
+                self._emcy(pp.EMCY_ERROR_RESET, self._reported_flags)
+
     def _stop_monitoring(self) -> None:
         self._monitoring = False
         if self.pump.powered and self.pump.watchdog_armed:
@@ -418,7 +477,8 @@ class CanopenPumpFace:
 
     # ----- frames ---------------------------------------------------------------------
     def _dispatch(self, msg: can.Message) -> None:
-        if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
+        # not is_rx: a bus that echoes our own frames (receive_own_messages) gives them back
+        if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id or not msg.is_rx:
             self.stats["ignored"] += 1
             return
         can_id = msg.arbitration_id
@@ -427,22 +487,26 @@ class CanopenPumpFace:
                 self.stats["ignored"] += 1
                 return
             self.stats["sdo_requests"] += 1
+        self._deliver(can_id, msg.data, msg.timestamp)
+
+    def _deliver(self, can_id: int, data, timestamp) -> None:
         if can_id not in self.network.subscribers:
             self.stats["ignored"] += 1
             return
         try:
-            self.network.notify(can_id, msg.data, msg.timestamp)
+            self.network.notify(can_id, data, timestamp)
         except Exception:   # wire input never raises out of the face
             self.stats["errors"] += 1
-            log.exception("handling CAN frame 0x%03X %s", can_id, bytes(msg.data).hex())
+            log.exception("handling CAN frame 0x%03X %s", can_id, bytes(data).hex())
 
     def _resubscribe(self) -> None:
-        """(Re)subscribe the RPDO and the watched heartbeat at their current COB-IDs."""
-        handlers = {"rpdo": self._on_rpdo, "heartbeat": self._on_consumer_heartbeat}
+        """(Re)subscribe SYNC, the RPDO and the watched heartbeat at their current COB-IDs."""
+        handlers = {"sync": self._on_sync_frame, "rpdo": self._on_rpdo,
+                    "heartbeat": self._on_consumer_heartbeat}
         for key, can_id in self._subscribed.items():
             if self.network.subscribers.get(can_id):
                 self.network.unsubscribe(can_id, handlers[key])
-        self._subscribed = {}
+        self._subscribed = {"sync": self._od_raw(pp.COB_ID_SYNC.index, 0) & 0x7FF}
         rpdo_cob = self._od_raw(pp.RPDO1_COMM, 1)
         if not rpdo_cob & 0x80000000:
             self._subscribed["rpdo"] = rpdo_cob & 0x7FF
@@ -454,9 +518,35 @@ class CanopenPumpFace:
             self.network.subscribe(can_id, handlers[key])
 
     def _on_sync_frame(self, can_id, data, timestamp) -> None:
-        # The rig produces SYNC on this same bus object and calls on_sync itself
-        # (the hub never echoes a client's own frames); a SYNC from elsewhere is counted.
+        """A SYNC (from the bus, or the rig's own by on_sync), at bus time _now_s: the last RPDO1
+        applied, EMCY for alarm changes, then the TPDOs of this SYNC (type n: when the SYNC
+        counter, if the SYNC carries one, else the count of SYNCs since boot-up, is a multiple
+        of n). A malformed SYNC (counter 0 or above 240, 2 bytes or more) is counted, ignored."""
+        counter = pp.sync_counter(bytes(data))
+        if counter is None:
+            self.stats["malformed"] += 1
+            return
         self.stats["sync_rx"] += 1
+        t_s = self._now_s
+        self._sync_count += 1
+        if self.state != pp.NMT_STOPPED:
+            if (self._comm or self._comm_parameters()).sync_cycle_us:
+                self._last_sync_s = t_s
+            if self._sync_lost:
+                self._sync_lost = False
+                self._emcy(pp.EMCY_ERROR_RESET, self._reported_flags)
+                self.link.event("can_sync_resumed")
+        self.apply_pending(t_s)
+        if self.state != pp.NMT_STOPPED:
+            self._send_alarm_changes()
+        comm = self._comm or self._comm_parameters()
+        if self.state == pp.NMT_OPERATIONAL:
+            number = counter or self._sync_count
+            for cob_id, every, layout, getters in comm.tpdos:
+                if number % every:
+                    continue
+                self._send(cob_id, layout.encode([value() for value in getters]))
+                self.stats["tpdo_tx"] += 1
 
     def _on_time_frame(self, can_id, data, timestamp) -> None:
         if pp.decode_time_of_day(bytes(data)) is None:
@@ -574,7 +664,7 @@ class CanopenPumpFace:
         cob_id = self._od_raw(pp.COB_ID_EMCY.index, 0)
         if cob_id & 0x80000000:
             return
-        payload = struct.pack("<HB", code, pp.error_register(flags)) + pp.emcy_data(flags)
+        payload = struct.pack("<HB", code, self._error_register(flags)) + pp.emcy_data(flags)
         self._send(cob_id & 0x7FF, payload)
         self.stats["emcy_tx"] += 1
 
@@ -587,6 +677,14 @@ class CanopenPumpFace:
         for bit in _bits(now & ~old):
             self._reported_flags |= bit
             self._emcy(pp.EMCY_CODES.get(pp.Alarm(bit), 0xFF00), self._reported_flags)
+
+    def _error_register(self, flags: int) -> int:
+        """0x1001: the alarm flags' (pump_profile.error_register), plus generic and
+        communication while SYNC is lost (0x1006)."""
+        register = pp.error_register(flags)
+        if self._sync_lost:
+            register |= pp.ERROR_REGISTER_GENERIC | pp.ERROR_REGISTER_COMMUNICATION
+        return register
 
     def status_word(self) -> int:
         pump, flags = self.pump, self.alarm_flags
@@ -613,7 +711,8 @@ class CanopenPumpFace:
                 getters = tuple(self._live_values[v.index] for v in layout.variables)   # all live
                 tpdos.append((cob_id & 0x7FF, every, layout, getters))
         self._comm = _CommParameters(tuple(tpdos), self._od_raw(pp.PRODUCER_HEARTBEAT_MS.index, 0),
-                                     self._od_raw(pp.CONSUMER_HEARTBEAT_1.index, 1))
+                                     self._od_raw(pp.CONSUMER_HEARTBEAT_1.index, 1),
+                                     self._od_raw(pp.COMM_CYCLE_PERIOD_US.index, 0))
         return self._comm
 
     def _drop_comm_parameters(self, **_) -> None:
@@ -650,7 +749,7 @@ class CanopenPumpFace:
         Each reads the pump and its config when called: an SDO write replaces the config."""
         pump = self.pump
         return {
-            pp.ERROR_REGISTER.index: lambda: pp.error_register(self.alarm_flags),
+            pp.ERROR_REGISTER.index: lambda: self._error_register(self.alarm_flags),
             pp.CONCENTRATION.index: lambda: round(pump.config.concentration_mg_ml * pp.CONCENTRATION_WIRE_PER_MG_ML),
             pp.SYRINGE_SIZE.index: lambda: pump.config.syringe_ml,
             pp.SYRINGE_FILL_VOLUME.index: lambda: round(pump.loaded_ml * pp.VOLUME_WIRE_PER_ML),
@@ -708,6 +807,11 @@ class CanopenPumpFace:
         elif key in _COB_ID_OBJECTS:
             if value & 0x3FFFF800:            # 11-bit identifiers only
                 raise SdoAbortedError(pp.ABORT_VALUE_RANGE)
+        elif index == pp.COB_ID_SYNC.index:
+            # CiA 301: a node that cannot produce SYNC refuses bit 30 (gen), one with 11-bit
+            # identifiers only bit 29 (frame); bit 31 is "do not care"
+            if value & 0x7FFFF800 or pp.restricted_can_id(value & 0x7FF):
+                raise SdoAbortedError(pp.ABORT_VALUE_RANGE)
         elif key == (pp.CONSUMER_HEARTBEAT_1.index, 1):
             watched = (value >> 16) & 0xFF
             if value >> 24 or watched > 127 or (watched == 0 and value & 0xFFFF):
@@ -716,12 +820,15 @@ class CanopenPumpFace:
             self._next_heartbeat_s = None
         elif index in _CONFIG_INDICES:
             self._write_configuration(index, value)
-        if key in _COB_ID_OBJECTS or key == (pp.CONSUMER_HEARTBEAT_1.index, 1):
+        if (key in _COB_ID_OBJECTS or key == (pp.CONSUMER_HEARTBEAT_1.index, 1)
+                or index == pp.COB_ID_SYNC.index):
             # LocalNode stores the value after the callbacks: store it first, then follow it
             self.node.data_store.setdefault(index, {})[subindex] = bytes(data)
             if key == (pp.CONSUMER_HEARTBEAT_1.index, 1):
                 self._stop_monitoring()        # restarts with the next heartbeat received
             self._resubscribe()
+        if index in (pp.COB_ID_SYNC.index, pp.COMM_CYCLE_PERIOD_US.index):
+            self._stop_sync_watch()            # restarts with the next SYNC received
 
     def _write_configuration(self, index: int, value: int) -> None:
         pump, cfg = self.pump, self.pump.config

@@ -1,7 +1,8 @@
 """The emulated syringe pump's Asena GH serial face (protocol/spec/asena.md).
 
-The face sits on a pseudo-terminal (emulators/pty_port.py `PtyPort`) and on
-the shared pump model (emulators/pump_model.py `SyringePump`). It follows the
+The face sits on a pseudo-terminal (emulators/pty_port.py `PtyPort`) or an
+existing serial device (emulators/serial_device.py `SerialDevicePort`), paced
+at 38400 baud in realtime, and on the shared pump model (emulators/pump_model.py `SyringePump`). It follows the
 rig's face interface (emulators/faces.py): `fds()`, `service(t_s)`,
 `publish(t_s)`, `close()`; it never starts a thread and never sleeps.
 

@@ -11,15 +11,25 @@ Ts = 1 s. The order of a tick (see also ../shared/DESIGN.md, "Time"):
    the session acts);
 2. the patient's state at t_k feeds the BIS monitor model;
 3. the BIS face publishes its sample for t_k (when due and asked for);
-4. CAN: SYNC (every tick) and TIME (at start and every TIME_PERIOD_TICKS),
-   then the CAN pump face sends its TPDO(s) and heartbeat;
+4. CAN: TIME (at start and every TIME_PERIOD_TICKS) and SYNC (every tick; the
+   rig's SYNC producer is a node on the bus like any other, and the pump,
+   which shares the rig's bus connection, is handed it as a bus would hand it
+   to another node), then the CAN pump face answers it with its TPDOs (and
+   EMCY, heartbeat when due). With `sync_producer` off (`hil rig --no-sync`)
+   another node produces SYNC: the pump answers each one when it arrives and
+   applies the RPDO1 there, and the tick only reports alarm changes and runs
+   the pump's timers;
 5. lockstep: Outputs (what was written to each participant), then the
    barrier: the rig serves every port and the clock channel until every
    participant is idle until after t_k and every channel is drained; a
    participant's wake-up before t_k+1 is an instant of its own (Time, the
-   exchanges it starts, Outputs, barrier again). Realtime: the rig serves
-   until the wall clock reaches the next tick;
-6. the setpoint received in the tick is in force over [t_k, t_k+1);
+   exchanges it starts, Outputs, barrier again), and so is a timer of the CAN
+   pump's (a heartbeat period that is not a whole number of ticks).
+   Realtime: the rig serves until the wall clock reaches the next tick, and
+   runs the CAN pump's timers when the wall clock reaches them;
+6. the setpoint received in the tick is in force over [t_k, t_k+1) (CAN, the
+   rig as SYNC producer: the cycle's RPDO1 is applied now, before the next
+   SYNC);
 7. the pump delivers, the trend row of t_k is taken, the patient steps.
 
 The row of t_k is written by the first serve pass of tick k+1, once that tick's sample
@@ -32,6 +42,16 @@ start-up times never enter the record, and the same seed and commands give the
 same record whatever the machine's load. A participant that stays connected but
 lets no time move for `hang_guard_s` of wall clock ends the run (HangGuard,
 naming it, the record complete up to that instant).
+
+Serial lines: each serial face is a new pseudo-terminal or the serial device
+the configuration names (`bis_port`, `pump_serial_port`; emulators/serial_device.py).
+In realtime its bytes reach the host at the protocol's baud rate, 10 bits a
+byte, in wall time / speed: a write hands over what the line has carried and
+this loop pushes the rest as it falls due (`_serve` wakes for it, about once a
+millisecond of line time while bytes wait; no thread, no sleep, so a frame on
+one line never holds up another face). In lockstep the lines are not paced in
+wall time: the instants are simulation time, and pacing a 142-byte frame a
+simulated second would cap a session at about 40 simulated s per wall s.
 """
 from __future__ import annotations
 
@@ -105,6 +125,11 @@ class RigConfig:
     bis_mode: str = "binary"
     bis_processing: str = "ideal"
     bis_ascii_period_s: int = 5
+    # A serial line's device end on an existing serial device (a path or pyserial URL, opened
+    # at the protocol's baud rate, 8N1, exclusive: emulators/serial_device.py); None: a new
+    # pseudo-terminal under run_dir
+    bis_port: str | None = None
+    pump_serial_port: str | None = None
     bis_seed: int = 0
     clock: str = "lockstep"
     speed: float = 1.0
@@ -116,6 +141,9 @@ class RigConfig:
     record_dir: Path | None = None
     endpoints_path: Path | None = None
     wait_for_control: bool = True          # lockstep: the first tick waits for a controller
+    # CAN: the rig produces SYNC every tick; False (`--no-sync`): another node does (the
+    # controller, a real master); the pump answers every SYNC it receives either way
+    sync_producer: bool = True
     bis_monitor: bool = True               # False: the pump alone (`hil pump`)
     # With no pump: the rate the patient receives, as (t_s, rate_mg_min) breakpoints.
     rate_profile: tuple = ((0.0, 0.0),)
@@ -139,6 +167,11 @@ class RigConfig:
         check("Asena dialect", self.pump_serial_dialect, ASENA_DIALECTS)
         check("BIS mode", self.bis_mode, BIS_MODES)
         check("BIS ASCII period", self.bis_ascii_period_s, (1, 5))
+        if self.bis_port is not None and not self.bis_monitor:
+            raise ValueError("a BIS serial port needs the BIS monitor")
+        if self.pump_serial_port is not None and self.pump_face not in ("serial", "both"):
+            raise ValueError(f"a pump serial port needs the Asena face (pump face serial or both, "
+                             f"got {self.pump_face})")
         disturbance_profile(self.disturbance)  # raises on an unknown name
         if not (isinstance(self.duration_s, int) and self.duration_s > 0):
             raise ValueError(f"duration must be a positive whole number of seconds, got {self.duration_s!r}")
@@ -283,6 +316,8 @@ class Rig:
         self._controlled_by: set[str] = set()   # which faces' hosts took the pump
         self._selector = selectors.DefaultSelector()
         self._spin_misses = 0
+        self._lines: list = []                  # [port, face, watching for writable] per serial line
+        self._realtime_tick: tuple[int, float] | None = None   # realtime: (k, wall_start) in a window
         self.stats = {"ticks": 0, "instants": 0}
         # the rig's end of each device channel, counted for the clock's barrier
         self.channels: dict[str, RigChannel] = {}
@@ -333,7 +368,6 @@ class Rig:
     def open(self) -> dict:
         """Open every port and bus; write the endpoints file; return the endpoints."""
         from emulators.bis_monitor import BisMonitorFace
-        from emulators.pty_port import PtyPort
 
         cfg = self.config
         run_dir = Path(cfg.run_dir) if cfg.run_dir else Path(tempfile.mkdtemp(prefix="hil-rig-"))
@@ -341,25 +375,29 @@ class Rig:
         capture = (lambda name: self.record_dir / f"{name}.bin") if self.record_dir else (lambda name: None)
         self.endpoints = {"clock": cfg.clock, "speed": cfg.speed}
         if cfg.bis_monitor:
-            bis_pty = PtyPort(run_dir / "bis", capture_path=capture("bis-serial"))
+            bis_pty = self._open_line("bis", cfg.bis_port, run_dir / "bis", capture("bis-serial"))
             self.channels["bis"] = bis_pty.counts("bis")
             bis_port = self.faults.wrap_port("bis", bis_pty)
             self.bis_face = BisMonitorFace(bis_port, self.bis_model, mode=cfg.bis_mode,
                                            ascii_period_s=cfg.bis_ascii_period_s, link=self.face_link("bis"))
             self.faces.append(self.bis_face)
-            self.endpoints.update(bis=str(run_dir / "bis"), bis_mode=cfg.bis_mode)
+            self._lines.append([bis_pty, self.bis_face, False])
+            self.endpoints.update(self._line_endpoints("bis", cfg.bis_port, run_dir / "bis"),
+                                  bis_mode=cfg.bis_mode)
         if cfg.pump_face != "none":
             self.endpoints.update(pump_node_id=cfg.pump_node_id, pump_eds=str(pump_profile.EDS_PATH),
                                   concentration_mg_ml=cfg.pump.concentration_mg_ml)
         if cfg.pump_face in ("serial", "both"):
             from emulators.pump_serial import AsenaPumpFace
-            pump_pty = PtyPort(run_dir / "pump", capture_path=capture("pump-serial"))
+            pump_pty = self._open_line("pump", cfg.pump_serial_port, run_dir / "pump", capture("pump-serial"))
             self.channels["pump"] = pump_pty.counts("pump")
             pump_port = self.faults.wrap_port("pump", pump_pty)
             self.serial_face = AsenaPumpFace(pump_port, self.pump, link=self.face_link("pump-serial"),
                                              dialect=cfg.pump_serial_dialect)
             self.faces.append(self.serial_face)
-            self.endpoints.update(pump_serial=str(run_dir / "pump"), pump_serial_dialect=cfg.pump_serial_dialect)
+            self._lines.append([pump_pty, self.serial_face, False])
+            self.endpoints.update(self._line_endpoints("pump_serial", cfg.pump_serial_port, run_dir / "pump"),
+                                  pump_serial_dialect=cfg.pump_serial_dialect)
         if cfg.pump_face in ("can", "both"):
             from emulators.pump_can import CanopenPumpFace
             can_config = cfg.can
@@ -412,6 +450,51 @@ class Rig:
     def _bus_time(self) -> float:
         return self.t_s
 
+    def _line_baud(self, line: str) -> int:
+        from emulators.serial_device import protocol_baud
+        return protocol_baud(line, self.config.bis_mode)
+
+    def _open_line(self, line: str, device: str | None, link_path: Path, capture_path):
+        """A serial line's device end (a new pty, or the configured serial device), paced at
+        the protocol's baud rate in realtime (wall time / speed); not paced in lockstep, whose
+        instants are simulation time. Raises SerialLineError (naming `line`)."""
+        from emulators.serial_device import open_serial_line
+        speed = self.config.speed if self.config.clock == "realtime" else None
+        return open_serial_line(line, device, link_path, self._line_baud(line), speed=speed,
+                                capture_path=capture_path)
+
+    def _line_endpoints(self, key: str, device: str | None, link_path: Path) -> dict:
+        """A pty's path is where a host connects (`bis`, `pump_serial`); a serial device is the
+        rig's end of a cable whose far end it cannot name (`bis_device`, `pump_serial_device`)."""
+        line = "pump" if key == "pump_serial" else "bis"
+        if device is None:
+            return {key: str(link_path), f"{key}_baud": self._line_baud(line)}
+        return {f"{key}_device": device, f"{key}_baud": self._line_baud(line)}
+
+    def _serve_lines(self) -> float | None:
+        """Push the serial ports' bytes that are due. Returns the wall seconds until a paced
+        line's next piece is (None: none waits for its line). Bytes that wait for room in the
+        kernel's queue (a reader not reading, a hardware UART's output buffer full: in
+        lockstep, the line paces the session) wake the loop when the port is writable."""
+        due = None
+        for line in self._lines:
+            port = line[0]
+            if not port.pending_bytes:
+                if not line[2]:
+                    continue            # the usual case: nothing waits
+                queued = False
+            else:
+                port.service()
+                left = port.tx_due_s()
+                if left is not None and (due is None or left < due):
+                    due = left
+                queued = left is None and port.pending_bytes > 0
+            if queued != line[2]:
+                line[2] = queued
+                events = selectors.EVENT_READ | selectors.EVENT_WRITE if queued else selectors.EVENT_READ
+                self._selector.modify(port.fileno(), events, line[1])
+        return due
+
     # -- the loop -----------------------------------------------------------------------
     def stop(self) -> None:
         self._stopping = True
@@ -432,6 +515,10 @@ class Rig:
             hold_s = hub.timeout()
             if hold_s is not None and (timeout_s is None or hold_s < timeout_s):
                 timeout_s = hold_s
+        if self._lines:             # the lines' bytes that are due go; wake for the next (realtime)
+            line_s = self._serve_lines()
+            if line_s is not None and (timeout_s is None or line_s < timeout_s):
+                timeout_s = line_s
         select = self._selector.select
         ready = select(0)
         if not ready and timeout_s != 0:
@@ -458,7 +545,9 @@ class Rig:
         if hub is not None and ready:
             hub.service(ready)      # the controller's frames reach the face's bus before it looks
         for face in self.faces:
-            if face in faces or face is self.can_face:  # python-can buffers frames itself
+            if face is self.can_face:  # every pass: python-can buffers frames itself
+                face.service(self._can_time())
+            elif face in faces:
                 face.service(self.t_s)
         if hub is not None:
             hub.flush(log=False)    # the faces' answers, in one send per client; logged next pass
@@ -517,8 +606,12 @@ class Rig:
                     with self._tick_batch:
                         if k % TIME_PERIOD_TICKS == 0:
                             self.bus.send(can_time_message(self.t_s))
-                        self._send_frame(pump_profile.SYNC_COB_ID, b"")
-                        self.can_face.on_sync(self.t_s)  # the hub does not echo our own SYNC
+                        if cfg.sync_producer:
+                            self._send_frame(pump_profile.SYNC_COB_ID, b"")
+                            # the pump shares our bus connection, which does not echo our own frames
+                            self.can_face.on_sync(self.t_s)
+                        else:
+                            self.can_face.tick(self.t_s)
                 if self.serial_face is not None:
                     self.serial_face.publish(self.t_s)
                 if lockstep:
@@ -527,7 +620,7 @@ class Rig:
                 else:
                     self._window(k, wall_start)
                 self.t_s = k * TS_S              # intra-tick instants are over: the tick's own time
-                if self.can_face is not None:
+                if self.can_face is not None and cfg.sync_producer:
                     self.can_face.apply_pending(self.t_s)
                 delivered = self.pump.tick(self.t_s, TS_S)
                 # sorted: a frozenset's order changes with PYTHONHASHSEED, the record must not
@@ -562,6 +655,7 @@ class Rig:
         for fd in face.fds():
             self._selector.unregister(fd)
         self.faces.remove(face)
+        self._lines = [line for line in self._lines if line[1] is not face]
         face.close()
         self.bis_face = None
         self.faults.faces.pop("bis", None)
@@ -570,16 +664,16 @@ class Rig:
     def _revive_bis_monitor(self) -> None:
         """It was started again: a new port at the same path, output off until asked."""
         from emulators.bis_monitor import BisMonitorFace
-        from emulators.pty_port import PtyPort
         cfg = self.config
         path, capture_path = self._bis_port_args
-        pty = PtyPort(path, capture_path=capture_path)
+        pty = self._open_line("bis", cfg.bis_port, path, capture_path)
         self.channels["bis"] = pty.counts("bis")
         port = self.faults.ports["bis"]
         port.port = pty                      # the fault layer stays in front of the new port
         self.bis_face = BisMonitorFace(port, self.bis_model, mode=cfg.bis_mode,
                                        ascii_period_s=cfg.bis_ascii_period_s, link=self.face_link("bis"))
         self.faces.append(self.bis_face)
+        self._lines.append([pty, self.bis_face, False])
         for fd in self.bis_face.fds():
             self._selector.register(fd, selectors.EVENT_READ, self.bis_face)
         self.faults.faces["bis"] = self.bis_face
@@ -614,11 +708,16 @@ class Rig:
         while not self._stopping:
             if served and server.ready(self.t_s) and self._ports_idle():
                 wake_s = server.next_wake_s()
+                timer_s = self._can_timer_s()
+                if timer_s is not None and timer_s < wake_s:
+                    wake_s = timer_s
                 if start or wake_s >= t_next_s - 1e-9:
                     return
                 self.t_s = wake_s
                 self.stats["instants"] += 1
                 server.time(wake_s)
+                if timer_s is not None and timer_s <= wake_s + 1e-9:
+                    self.can_face.timers(wake_s)     # the rig's own output of this instant
                 self._outputs_done()
                 continue
             if self._serve(0 if not served else HANG_CHECK_S, 0 if not served else LOCKSTEP_SPIN_S):
@@ -638,13 +737,43 @@ class Rig:
         return sample
 
     def _window(self, k: int, wall_start: float) -> None:
-        """Realtime: serve until the wall clock reaches the next tick."""
-        deadline = wall_start + (k + 1) * TS_S / self.config.speed
-        while not self._stopping:
-            left = deadline - time.monotonic()
-            if left <= 0:
-                break
-            self._serve(left - REALTIME_POLL_S if left > REALTIME_POLL_S else 0)
+        """Realtime: serve until the wall clock reaches the next tick; the CAN pump's timers
+        run when the wall clock reaches them."""
+        speed = self.config.speed
+        deadline = wall_start + (k + 1) * TS_S / speed
+        self._realtime_tick = (k, wall_start)
+        try:
+            while not self._stopping:
+                now = time.monotonic()
+                left = deadline - now
+                if left <= 0:
+                    break
+                timer_s = self._can_timer_s()
+                if timer_s is not None and timer_s < (k + 1) * TS_S:
+                    timer_left = wall_start + timer_s / speed - now
+                    if timer_left <= 0:
+                        self.can_face.timers(self._can_time())
+                        continue
+                    left = min(left, timer_left)
+                self._serve(left - REALTIME_POLL_S if left > REALTIME_POLL_S else 0)
+        finally:
+            self._realtime_tick = None
+
+    def _can_time(self) -> float:
+        """The CAN pump's bus time now: the instant's in lockstep; in a realtime tick's window,
+        the wall clock's (times the speed), within the tick."""
+        if self._realtime_tick is None:
+            return self.t_s
+        k, wall_start = self._realtime_tick
+        t_s = (time.monotonic() - wall_start) * self.config.speed
+        return min(max(t_s, k * TS_S), (k + 1) * TS_S - 1e-6)
+
+    def _can_timer_s(self) -> float | None:
+        """When the CAN pump's next timer is due (bus s), if after now; None if none."""
+        if self.can_face is None:
+            return None
+        timer_s = self.can_face.next_timer_s()
+        return timer_s if timer_s is not None and timer_s > self.t_s + 1e-9 else None
 
     def _hold_trend_row(self, sample, reading, rate_mg_min: float) -> None:
         """The tick's trend row, as the state is now; written by the next serve pass (or at the

@@ -52,7 +52,8 @@ ERROR_REGISTER = Entry(0x1001, 0, UNSIGNED8, "ro", True)
 ERROR_HISTORY_COUNT = Entry(0x1003, 0, UNSIGNED8, "rw")   # write 0 to clear
 ERROR_HISTORY_DEPTH = 8
 ERROR_HISTORY = tuple(Entry(0x1003, n, UNSIGNED32, "ro") for n in range(1, ERROR_HISTORY_DEPTH + 1))
-COB_ID_SYNC = Entry(0x1005, 0, UNSIGNED32, "rw")
+COB_ID_SYNC = Entry(0x1005, 0, UNSIGNED32, "rw")             # bit 30 (producer) refused: a consumer only
+COMM_CYCLE_PERIOD_US = Entry(0x1006, 0, UNSIGNED32, "rw")    # expected SYNC period, us of bus time; 0 = none
 DEVICE_NAME = Entry(0x1008, 0, VISIBLE_STRING, "const")
 COB_ID_TIME = Entry(0x1012, 0, UNSIGNED32, "rw")
 COB_ID_EMCY = Entry(0x1014, 0, UNSIGNED32, "rw")
@@ -108,7 +109,7 @@ TPDO_LAYOUTS = (
 
 # ---- COB-IDs (pre-defined connection set)
 NMT_COB_ID = 0x000
-SYNC_COB_ID = 0x080
+SYNC_COB_ID = 0x080           # the default of 0x1005
 TIME_COB_ID = 0x100
 EMCY_COB_BASE = 0x080
 RPDO1_COB_BASE = 0x200
@@ -191,6 +192,8 @@ EMCY_CODES: dict[Alarm, int] = {
     Alarm.COMMS_LOST: EMCY_HEARTBEAT_LOST,
 }
 
+EMCY_SYNC_LOST = 0x8100         # CiA 301: communication, generic (no SYNC for 1.5 x 0x1006)
+
 # Error register (0x1001) bits
 ERROR_REGISTER_GENERIC = 0x01
 ERROR_REGISTER_COMMUNICATION = 0x10
@@ -204,6 +207,12 @@ ABORT_VALUE_TOO_LOW = 0x06090032
 ABORT_MAX_LESS_THAN_MIN = 0x06090036
 ABORT_PARAMETER_INCOMPATIBLE = 0x06040043
 ABORT_DEVICE_STATE = 0x08000022
+
+# ---- SYNC (CiA 301): COB-ID bits of 0x1005, the optional counter byte
+COB_ID_SYNC_PRODUCER = 1 << 30    # "gen": this node produces SYNC (the pump cannot: abort 0x06090030)
+COB_ID_EXTENDED = 1 << 29         # 29-bit identifier (the pump has 11-bit ones only: abort 0x06090030)
+SYNC_COUNTER_MAX = 240            # a SYNC counter runs 1..0x1019 of its producer, at most 240
+SYNC_TIMEOUT_CYCLES = 1.5         # SYNC lost after this many communication cycle periods (0x1006)
 
 RATE_WIRE_PER_ML_H = 100          # 1 = 0.01 ml/h
 VOLUME_WIRE_PER_ML = 1000         # 1 = 0.001 ml
@@ -260,6 +269,23 @@ def setpoint_wire(rate_ml_h: float, rate_min_ml_h: float) -> int:
     where the rate is below the pump's minimum, which the pump would refuse."""
     raw = rate_ml_h_to_wire(rate_ml_h)
     return 0 if raw < rate_ml_h_to_wire(rate_min_ml_h) else raw
+
+
+def restricted_can_id(can_id: int) -> bool:
+    """CiA 301's restricted CAN-IDs (NMT, reserved, TIME's neighbours, default SDO and
+    NMT error control ranges): no COB-ID object may be set to one."""
+    return (can_id <= 0x07F or 0x101 <= can_id <= 0x180 or 0x581 <= can_id <= 0x5FF
+            or 0x601 <= can_id <= 0x67F or 0x6E0 <= can_id <= 0x6FF or 0x701 <= can_id <= 0x7FF)
+
+
+def sync_counter(data: bytes) -> int | None:
+    """A SYNC frame's counter: 0 without one (DLC 0), 1..240 with one (DLC 1); None if the
+    frame is malformed (a counter of 0 or above 240, or more than one data byte)."""
+    if not data:
+        return 0
+    if len(data) == 1 and 1 <= data[0] <= SYNC_COUNTER_MAX:
+        return data[0]
+    return None
 
 
 def rising_edges(previous_word: int, word: int) -> Command:

@@ -156,8 +156,8 @@ class Rewrite(bis_monitor.BisMonitorFace):
     def rewrite(self, data: bytes) -> bytes:
         return data
 
-    def _write(self, data: bytes) -> bool:
-        return super()._write(self.rewrite(bytes(data)))
+    def _write(self, data: bytes, sample: bool = False) -> bool:
+        return super()._write(self.rewrite(bytes(data)), sample)
 
 
 def is_pv(frame: bytes) -> bool:

@@ -53,6 +53,7 @@ DEVICES = {
     "serial-gh": ("pump-serial", ("pump", "--face", "serial", "--dialect", "gh"),
                   NO_ALARM_NO_SYRINGE | {"ASENA-7.1", "ASENA-7.2"}),        # no project extensions
     "rig-serial": ("pump-serial", ("rig", "--pump", "serial", "--duration", str(10**6)), NO_ALARM_NO_SYRINGE),
+    "rig-can": ("pump-can", ("rig", "--pump", "can", "--duration", str(10**6)), set()),
 }
 
 
@@ -413,7 +414,8 @@ def test_broken_can_face_fails_its_clause(tmp_path, monkeypatch, clause_id, face
 
 class BenchPump(pump_can_face.CanopenPumpFace):
     """A pump on a bench bus, on its own clock: each SYNC it receives, in frame
-    order, applies the cycle's RPDO, advances its clock and sends its TPDOs."""
+    order, applies the cycle's RPDO and advances its clock; the face then answers
+    that SYNC (TPDOs) and runs its tick (EMCY, heartbeat) at the new time."""
 
     PERIOD_S = 0.1
     ticks = 0
@@ -423,11 +425,12 @@ class BenchPump(pump_can_face.CanopenPumpFace):
         return self.ticks * self.PERIOD_S
 
     def _on_sync_frame(self, can_id, data, timestamp):
-        super()._on_sync_frame(can_id, data, timestamp)
         self.apply_pending(self.bench_t_s)
         self.pump.tick(self.bench_t_s, self.PERIOD_S)
         self.ticks += 1
-        self.on_sync(self.bench_t_s)
+        self._now_s = self.bench_t_s
+        super()._on_sync_frame(can_id, data, timestamp)
+        self.tick(self.bench_t_s)
 
 
 def test_can_tester_produces_sync_on_a_bus_without_one():

@@ -296,6 +296,11 @@ class TpdoInPreOperational(_CanFace):
             self._send(pp.TPDO_COB_BASES[0] + self.node_id, bytes(6))
 
 
+class SyncCounterIgnored(_CanFace):
+    def _on_sync_frame(self, can_id, data, timestamp):
+        super()._on_sync_frame(can_id, b"", timestamp)    # wrong: every SYNC as one without a counter
+
+
 class NmtForAnyNode(_CanFace):
     def _on_nmt(self, can_id, data, timestamp):
         if len(data) >= 2 and data[1] not in (0, self.node_id):
@@ -366,6 +371,9 @@ CAN_BREAKS = [
     ("CAN-6.4", sends(_operational_beat_wrong), "FAILED: heartbeat 05 missing"),
     ("CAN-6.6", NmtForAnyNode, "FAILED: NMT pre-operational to node 17"),
     ("CAN-7.2", MonitorsFromTheStart, "EMCY 0x8130"),
+    ("CAN-9.1", write_accepted(lambda f, i, s, d: i == pp.COB_ID_SYNC.index and d[3] & 0x40),
+     "0x1005 = 0x40000080, bit 30 (produce): written (expected abort 0x06090030)"),
+    ("CAN-9.2", SyncCounterIgnored, "(expected none (malformed))"),
     ("CAN-10.2", WrongLengthTaken, "0x2000 written 2 bytes: written (expected abort 0x06070010)"),
     ("CAN-10.3", ShortNmtObeyed, "(expected still OPERATIONAL)"),
 ]

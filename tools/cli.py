@@ -28,6 +28,7 @@ COMMAND_MODULES = [
     "tools.cmd_conformance",
     "tools.cmd_controller",
     "tools.cmd_fault",
+    "tools.nullmodem",
 ]
 
 

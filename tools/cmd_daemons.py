@@ -12,9 +12,11 @@ from pathlib import Path
 from emulators.patient import NOMINAL_PATIENT, table_patient
 from emulators.pump_model import PumpConfig
 from emulators.rig import CLOCKS, Rig, RigConfig
+from emulators.serial_device import SerialLineError, SerialLineGone, protocol_baud
 from tools.cmd_patient import read_rates
-from tools.cmd_rig import can_option, dialect_argument, dialect_option
+from tools.cmd_rig import can_option, dialect_argument, dialect_option, sync_argument, sync_option
 from tools.records import read_trend
+from tools.rig_setup import check_serial_ports, serial_port_error
 from tools.scenario import DEFAULT_WATCHDOG_MS, WATCHDOG_MS_RANGE
 from tools.usage import UsageError
 
@@ -45,6 +47,11 @@ def register(subparsers) -> None:
                            f"{WATCHDOG_MS_RANGE[0]}..{WATCHDOG_MS_RANGE[1]} (default {DEFAULT_WATCHDOG_MS}, "
                            "as a real GH). On CAN the host sets it (consumer heartbeat time)")
     dialect_argument(pump)
+    pump.add_argument("--serial-port", metavar="PATH|URL",
+                      help="the Asena face on an existing serial device (a path such as /dev/ttyUSB0 or one "
+                           "end of a null-modem pair, or a pyserial URL), opened at 38400 baud 8N1, "
+                           "exclusive (default: a new pseudo-terminal); needs --face serial or both")
+    sync_argument(pump, "--face")
     _common(pump)
     pump.set_defaults(func=run_pump)
 
@@ -59,18 +66,31 @@ def register(subparsers) -> None:
     source.add_argument("--replay", metavar="TREND.csv", help="replay the bis_measured column of a session trend")
     bis.add_argument("--noise", action="store_true")
     bis.add_argument("--seed", type=int)
+    bis.add_argument("--port", metavar="PATH|URL",
+                     help="the monitor on an existing serial device (a path such as /dev/ttyUSB0 or one end "
+                          "of a null-modem pair, or a pyserial URL), opened at the mode's baud rate (57600 "
+                          "binary, 9600 ASCII) 8N1, exclusive (default: a new pseudo-terminal)")
     _common(bis)
     bis.set_defaults(func=run_bis_monitor)
 
 
-def _serve(config: RigConfig, what: str) -> int:
+def _serve(config: RigConfig, what: str, port_options: dict[str, str]) -> int:
+    """Run the daemon; `port_options`: the rig's serial line -> the option naming its device."""
     logging.basicConfig(level=logging.WARNING, format="%(name)s: %(message)s")
+    check_serial_ports(config, port_options)
     rig = Rig(config)
     rig.install_signal_handlers()
     try:
-        endpoints = rig.open()
+        try:
+            endpoints = rig.open()
+        except SerialLineError as error:   # taken between the check and now
+            raise UsageError(serial_port_error(error, port_options.get(error.line, error.line),
+                                               protocol_baud(error.line, config.bis_mode))) from None
         print(f"{what}: {json.dumps(endpoints)}", file=sys.stderr, flush=True)
         rig.run()
+    except SerialLineGone as error:
+        print(f"hil {what}: error: {error}", file=sys.stderr)
+        return 1
     finally:
         rig.close()
     return 0
@@ -86,6 +106,7 @@ def _paths(args) -> dict:
 def run_pump(args) -> int:
     can = can_option(args.can)
     dialect = dialect_option(args.dialect, args.face, "--face")
+    no_sync = sync_option(args.no_sync, args.face, "--face")
     low_ms, high_ms = WATCHDOG_MS_RANGE
     if not low_ms <= args.watchdog_ms <= high_ms:
         raise UsageError(f"--watchdog-ms must be an integer from {low_ms} to {high_ms} (ms), "
@@ -96,11 +117,18 @@ def run_pump(args) -> int:
         extra = {"pump_node_id": args.node_id} if args.node_id is not None else {}
         if dialect is not None:
             extra["pump_serial_dialect"] = dialect
+        if args.serial_port is not None:
+            if args.face not in ("serial", "both"):
+                raise UsageError(f"--serial-port is the Asena serial face's: it needs --face serial or both "
+                                 f"(got --face {args.face})")
+            extra["pump_serial_port"] = args.serial_port
+        if no_sync is False:
+            extra["sync_producer"] = False
         config = RigConfig(patient=table_patient(NOMINAL_PATIENT), pump_face=args.face, pump=pump, can=can,
                            bis_monitor=False, **extra, **_paths(args))
     except ValueError as error:
         raise UsageError(str(error)) from None
-    return _serve(config, "pump")
+    return _serve(config, "pump", {"pump": "--serial-port"})
 
 
 def run_bis_monitor(args) -> int:
@@ -124,7 +152,7 @@ def run_bis_monitor(args) -> int:
         config = RigConfig(patient=table_patient(args.patient), pump_face="none", rate_profile=profile,
                            replay_bis=replay, noise_seed=args.seed if args.noise else None,
                            bis_mode=args.mode, bis_ascii_period_s=args.ascii_period,
-                           bis_processing=args.processing, **_paths(args))
+                           bis_processing=args.processing, bis_port=args.port, **_paths(args))
     except ValueError as error:
         raise UsageError(str(error)) from None
-    return _serve(config, "bis-monitor")
+    return _serve(config, "bis-monitor", {"bis": "--port"})

@@ -9,8 +9,9 @@ from pathlib import Path
 
 from emulators.clock_server import HangGuard
 from emulators.rig import BIS_MODES, CLOCKS, PUMP_FACES, Rig
+from emulators.serial_device import SerialLineError, SerialLineGone, protocol_baud
 from protocol.asena import DEFAULT_DIALECT, DIALECT_HELP, DIALECTS
-from tools.rig_setup import rig_config
+from tools.rig_setup import check_serial_ports, rig_config, serial_port_error
 from tools.scenario import ScenarioError, load_scenario
 from tools.usage import UsageError
 
@@ -32,8 +33,15 @@ def register(subparsers) -> None:
                         "(wall clock, default 60)")
     p.add_argument("--pump", choices=PUMP_FACES, default="both", help="the pump's wire face (default both)")
     dialect_argument(p)
+    p.add_argument("--pump-port", metavar="PATH|URL",
+                   help="the Asena face on an existing serial device (a path or a pyserial URL), 38400 baud "
+                        "8N1, exclusive (default: a new pseudo-terminal); needs --pump serial or both")
     p.add_argument("--bis-mode", choices=BIS_MODES)
     p.add_argument("--bis-processing", choices=("ideal", "realistic"))
+    p.add_argument("--bis-port", metavar="PATH|URL",
+                   help="the BIS monitor on an existing serial device (a path or a pyserial URL), at the "
+                        "mode's baud rate (57600 binary, 9600 ASCII) 8N1, exclusive (default: a new "
+                        "pseudo-terminal)")
     p.add_argument("--noise", action="store_true", help="add BIS measurement noise (needs --seed)")
     p.add_argument("--seed", type=int, help="noise seed")
     p.add_argument("--can", metavar="JSON", help='a python-can configuration, e.g. '
@@ -41,6 +49,7 @@ def register(subparsers) -> None:
     p.add_argument("--endpoints", metavar="FILE", help="write the ports and bus as JSON once open")
     p.add_argument("--record", metavar="DIR", help="write trend.csv, events.jsonl, can.log, serial captures")
     p.add_argument("--run-dir", metavar="DIR", help="where the port symlinks go (default: a new temp dir)")
+    sync_argument(p, "--pump")
     p.add_argument("--no-wait", action="store_true",
                    help="lockstep: start ticking without waiting for a controller to take the pump")
     p.add_argument("--tick-log", action="store_true",
@@ -71,6 +80,22 @@ def dialect_option(dialect: str | None, face: str, face_option: str) -> str | No
     return dialect
 
 
+def sync_argument(parser, face_option: str) -> None:
+    parser.add_argument("--no-sync", action="store_true",
+                        help="CAN: produce no SYNC, another node does (the controller, a real master); "
+                             f"the pump answers every SYNC it receives (needs {face_option} can or both)")
+
+
+def sync_option(no_sync: bool, face: str, face_option: str) -> bool | None:
+    """--no-sync checked against the pump face: False (no SYNC producer), or None (the default)."""
+    if not no_sync:
+        return None
+    if face not in ("can", "both"):
+        raise UsageError(f"--no-sync is the CAN face's: it needs {face_option} can or both "
+                         f"(got {face_option} {face})")
+    return False
+
+
 def can_option(text: str | None) -> dict | None:
     """--can JSON: a python-can configuration (protocol.links.open_can checks its contents)."""
     if not text:
@@ -93,7 +118,11 @@ def run(args) -> int:
     overrides = dict(duration_s=args.duration, clock=args.clock, speed=args.speed,
                      hang_guard_s=args.hang_guard, pump_face=args.pump, bis_mode=args.bis_mode,
                      bis_processing=args.bis_processing,
-                     pump_serial_dialect=dialect_option(args.dialect, args.pump, "--pump"))
+                     pump_serial_dialect=dialect_option(args.dialect, args.pump, "--pump"),
+                     bis_port=args.bis_port, pump_serial_port=args.pump_port)
+    if args.pump_port is not None and args.pump not in ("serial", "both"):
+        raise UsageError(f"--pump-port is the Asena serial face's: it needs --pump serial or both "
+                         f"(got --pump {args.pump})")
     if args.patient is not None:
         from emulators.patient import table_patient
         try:
@@ -107,6 +136,7 @@ def run(args) -> int:
         overrides["noise_seed"] = args.seed
     if args.no_wait:
         overrides["wait_for_control"] = False
+    overrides["sync_producer"] = sync_option(args.no_sync, args.pump, "--pump")
     if args.tick_log:
         if not args.record:
             raise UsageError("--tick-log needs --record DIR (ticks.csv goes into the record folder)")
@@ -118,15 +148,21 @@ def run(args) -> int:
                             run_dir=Path(args.run_dir) if args.run_dir else None, can=can, **overrides)
     except ValueError as error:
         raise UsageError(str(error)) from None
+    port_options = {"bis": "--bis-port", "pump": "--pump-port"}
+    check_serial_ports(config, port_options)
     logging.basicConfig(level=logging.WARNING, format="%(name)s: %(message)s")
     rig = Rig(config)
     rig.install_signal_handlers()
     try:
-        endpoints = rig.open()
+        try:
+            endpoints = rig.open()
+        except SerialLineError as error:   # taken between the check and now
+            raise UsageError(serial_port_error(error, port_options[error.line],
+                                               protocol_baud(error.line, config.bis_mode))) from None
         print(f"rig: {config.clock} clock, patient {config.patient_label}, {config.duration_s} s; "
               f"endpoints: {json.dumps(endpoints)}", file=sys.stderr, flush=True)
         rig.run()
-    except HangGuard as error:
+    except (HangGuard, SerialLineGone) as error:
         print(f"rig: error: {error}", file=sys.stderr)
         return 1
     finally:

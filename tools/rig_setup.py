@@ -5,7 +5,9 @@ from pathlib import Path
 
 from emulators.pump_model import PumpConfig
 from emulators.rig import RigConfig
+from emulators.serial_device import SerialLineError, open_device, protocol_baud
 from tools.scenario import Scenario
+from tools.usage import UsageError
 
 
 def pump_config(scenario: Scenario) -> PumpConfig:
@@ -50,3 +52,23 @@ def rig_config(scenario: Scenario, record_dir: Path | None = None, endpoints_pat
     )
     settings.update({k: v for k, v in overrides.items() if v is not None})
     return RigConfig(**settings)
+
+
+def check_serial_ports(config: RigConfig, options: dict[str, str]) -> None:
+    """Before anything starts: open and close each serial device the configuration names
+    (pyserial, the protocol's baud rate, 8N1, exclusive), so a path that is no serial device,
+    a port open elsewhere or a URL pyserial refuses is one UsageError naming the option.
+    `options`: the rig's line ("bis", "pump") -> the option that named its device."""
+    ports = {"bis": config.bis_port, "pump": config.pump_serial_port}
+    for line, option in options.items():
+        if ports[line] is not None:
+            baud = protocol_baud(line, config.bis_mode)
+            try:
+                open_device(ports[line], baud, line).close()
+            except SerialLineError as error:
+                raise UsageError(serial_port_error(error, option, baud)) from None
+
+
+def serial_port_error(error: SerialLineError, option: str, baud: int) -> str:
+    """The one line a command prints for a serial device it cannot open."""
+    return f"{option}: cannot open {error.port!r} at {baud} baud 8N1: {error.reason}"

@@ -159,7 +159,13 @@ class CanTester(ClauseContext):
                 pass
 
     def _sync_producer(self) -> None:
-        while not self._stop_sync.wait(self.sync_period_s):
+        # on a fixed schedule (start + n periods), so that the period does not drift with the
+        # machine's load: the clauses count bus time in SYNCs
+        next_s = time.monotonic() + self.sync_period_s
+        while not self._stop_sync.wait(max(0.0, next_s - time.monotonic())):
+            next_s += self.sync_period_s
+            if next_s < time.monotonic():          # far behind (a stalled machine): start again
+                next_s = time.monotonic() + self.sync_period_s
             # our own frames are not received back: count it first, so that no answer to it
             # can be logged before it
             self._record(pp.SYNC_COB_ID, b"", False)
@@ -185,7 +191,7 @@ class CanTester(ClauseContext):
         else:
             self.own_sync = True
             self.tick_wall_s = self.sync_period_s
-            self.tick_ms = round(self.sync_period_s * 1000)
+            self.tick_ms = max(1, round(self.sync_period_s * self.speed * 1000))   # bus time, as above
             self._sync_thread = threading.Thread(target=self._sync_producer, name="tester SYNC", daemon=True)
             self._sync_thread.start()
             self.description += f", no SYNC on the bus: the tester sends SYNC every {self.sync_period_s:g} s"
@@ -1033,6 +1039,8 @@ def operational(ctx: CanTester):
     status = ctx.status()
     c.expect(status & pp.Status.REMOTE_OK, f"status {status_text(status)}", "REMOTE_OK")
     ctx.wait_syncs(1)
+    # the answer to that SYNC (with our own SYNC the count moves as it goes out, before it)
+    ctx.wait_frame(lambda f: f.can_id == ctx.tpdo_cobs[2] and not f.extended, since, ctx.ticks_wall(1) + 0.5)
     c.expect(len(ctx.tpdos(since)) >= 3, f"{len(ctx.tpdos(since))} TPDOs", "TPDO1-3 after each SYNC")
     return c.verdict()
 
@@ -1226,6 +1234,79 @@ def emcy_format(ctx: CanTester):
         c.expect(ok, f"{emcy_text(f)}", f"8 bytes, register 0x{want_register:02X}, flags 0x{want_flags:08X}, byte 7 0")
     c.expect(flags & pp.Alarm.SETPOINT_REFUSED and register == 0x81,
              f"while refused 0x1001 = 0x{register:02X}, 0x2115 = 0x{flags:X}", "0x81, flag 4")
+    return c.verdict()
+
+
+# ===== 9 SYNC and TIME ===============================================================================================
+def _private_sync(ctx: CanTester) -> int:
+    """Move the pump's SYNC to a COB-ID of the tester's own (its node's EMCY COB-ID, which it
+    never sends), so that no other SYNC producer on the bus reaches the pump; returns it."""
+    cob = pp.EMCY_COB_BASE + ctx.master_id
+    ctx.sdo_write(pp.COB_ID_SYNC.index, 0, cob)
+    return cob
+
+
+def _sync_answer(ctx: CanTester, cob: int, data: bytes = b"") -> list[Frame]:
+    """Send one SYNC on `cob`; the TPDOs that answer it (waited for up to a SYNC tick)."""
+    since = ctx.mark()
+    ctx.network.send_message(cob, data)
+    last = ctx.tpdo_cobs[2]
+    ctx.wait_frame(lambda f: f.can_id == last and not f.extended, since, ctx.ticks_wall(1) + 0.3)
+    return ctx.tpdos(since)
+
+
+@clause("CAN-9.1", "SYNC is consumed on the COB-ID of 0x1005: a written one is followed, the old one no longer "
+        "answered; bit 30 (produce SYNC) and bit 29 (29-bit) are refused with 0x06090030", "9")
+def sync_cob_id(ctx: CanTester):
+    c = Checks()
+    ctx.baseline()
+    original = ctx.sdo_read(pp.COB_ID_SYNC.index)
+    for value, what in ((original | pp.COB_ID_SYNC_PRODUCER, "bit 30 (produce)"),
+                        (original | pp.COB_ID_EXTENDED, "bit 29 (29-bit)")):
+        abort = ctx.sdo_try_write(pp.COB_ID_SYNC.index, 0, ctx.encode(pp.COB_ID_SYNC.index, 0, value))
+        expect_abort(c, f"0x1005 = 0x{value:08X}, {what}", abort, pp.ABORT_VALUE_RANGE)
+        after = ctx.sdo_read(pp.COB_ID_SYNC.index)
+        c.expect(after == original, f"reads 0x{after:08X}", f"0x{original:08X} (unchanged)")
+    try:
+        ctx.operational()
+        cob = _private_sync(ctx)
+        c.expect(ctx.sdo_read(pp.COB_ID_SYNC.index) == cob, f"0x1005 = 0x{cob:03X} written")
+        answer = _sync_answer(ctx, cob)
+        c.expect([f.can_id for f in answer] == ctx.tpdo_cobs,
+                 f"SYNC on 0x{cob:03X}: {[hex(f.can_id) for f in answer]}", "TPDO1-3")
+        old = _sync_answer(ctx, original & 0x7FF)
+        c.expect(not old, f"SYNC on the old 0x{original & 0x7FF:03X}: {len(old)} TPDOs", "none")
+    finally:
+        ctx.nmt(NMT_PRE_OPERATIONAL)
+        ctx.sdo_write(pp.COB_ID_SYNC.index, 0, original)
+    return c.verdict()
+
+
+@clause("CAN-9.2", "One TPDO set per SYNC; with a SYNC counter (1 data byte, 1..240) a type-n TPDO follows the "
+        "counter; a malformed SYNC (counter 0 or > 240, 2 bytes) is ignored", "9")
+def sync_counter(ctx: CanTester):
+    c = Checks()
+    ctx.baseline()
+    original, type1 = ctx.sdo_read(pp.COB_ID_SYNC.index), ctx.sdo_read(pp.TPDO_COMM[0], 2)
+    try:
+        ctx.sdo_write(pp.TPDO_COMM[0], 2, 2)
+        ctx.operational()
+        cob = _private_sync(ctx)
+        once = [f.can_id for f in _sync_answer(ctx, cob)]
+        c.expect(once in (ctx.tpdo_cobs, ctx.tpdo_cobs[1:]),
+                 f"SYNC without a counter: {[hex(i) for i in once]}", "one set (TPDO1 of type 2 or not)")
+        for counter in (1, 2, 3, 4, 9, 10):      # the counter decides, not how many SYNCs came before
+            answer = [f.can_id for f in _sync_answer(ctx, cob, bytes([counter]))]
+            want = ctx.tpdo_cobs if counter % 2 == 0 else ctx.tpdo_cobs[1:]
+            c.expect(answer == want, f"counter {counter}, TPDO1 of type 2: {[hex(i) for i in answer]}",
+                     f"{[hex(i) for i in want]}")
+        for data in (b"\x00", bytes([241]), b"\x01\x02"):
+            answer = _sync_answer(ctx, cob, data)
+            c.expect(not answer, f"SYNC {hexs(data)}: {len(answer)} TPDOs", "none (malformed)")
+    finally:
+        ctx.nmt(NMT_PRE_OPERATIONAL)
+        ctx.sdo_write(pp.COB_ID_SYNC.index, 0, original)
+        ctx.sdo_write(pp.TPDO_COMM[0], 2, type1)
     return c.verdict()
 
 
