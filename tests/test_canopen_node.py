@@ -360,3 +360,35 @@ def test_no_sync_without_a_can_face_is_a_usage_error(capsys, argv, message):
     assert cli.main(list(argv)) == 2
     err = capsys.readouterr().err
     assert message in err and len(err.strip().splitlines()) == 1, err
+
+
+def test_the_controller_produces_the_sync_for_a_rig_that_does_not(tmp_path):
+    """`hil controller --sync-producer` in front of `hil rig --no-sync` (as of a real pump
+    with no master on the bus): its SYNCs are the cycle; the pump answers each one."""
+    import subprocess
+    import sys
+    record = tmp_path / "record"
+    daemon = start_daemon(tmp_path, "rig", "--pump", "can", "--no-sync", "--clock", "realtime",
+                          "--speed", "1", "--duration", "60", "--record", str(record))
+    log_path = tmp_path / "controller.jsonl"
+    controller = subprocess.Popen([sys.executable, "-m", "tools.cli", "controller", "--endpoints",
+                                   str(tmp_path / "endpoints.json"), "--pump", "can", "--sync-producer",
+                                   "--algorithm", "pid", "--log", str(log_path)],
+                                  stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        time.sleep(12.0)
+    finally:
+        controller.terminate()
+        assert controller.wait(10) == 0, controller.stderr.read()
+        assert daemon.stop() == 0, daemon.log()[-3000:]
+    records = [json.loads(line) for line in log_path.read_text().splitlines()]
+    cycles = [r for r in records if r["kind"] == "decision" and not r.get("on_timer")]
+    assert len(cycles) >= 8                              # one a SYNC of its own, 1 s apart
+    gaps = [b["t_s"] - a["t_s"] for a, b in zip(cycles, cycles[1:])]
+    assert all(abs(g - 1.0) < 0.2 for g in gaps), gaps
+    statuses = [r for r in records if r["kind"] == "pump_status"]
+    assert statuses and statuses[-1]["status"]["status_word"] & pp.Status.INFUSING   # TPDOs answered them
+    assert statuses[-1]["status"]["rate_actual_ml_h"] > 0
+    with open(record / "trend.csv") as f:
+        rates = [float(line.split(",")[9]) for line in list(f)[1:]]
+    assert max(rates) > 0                                # the pump took the commands

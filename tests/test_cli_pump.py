@@ -104,3 +104,11 @@ def test_the_dialect_reaches_the_asena_face_and_the_endpoints(tmp_path, command,
             assert ask(port, "COMMS_PROTOCOL") == a.CommsProtocolReply()     # the rest as before
     finally:
         assert daemon.stop() == 0
+
+
+@pytest.mark.parametrize("argv", [["pump", "--face", "can"], ["rig", "--pump", "can", "--no-wait", "--duration", "2"]])
+@pytest.mark.parametrize("config", ['{"interface": "nope"}', '{"interface": "socketcan", "channel": "no-such-can9"}'])
+def test_a_can_configuration_python_can_refuses_is_one_line_naming_can_exit_2(capsys, argv, config):
+    status = main([*argv, "--can", config])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert status == 2 and err and err[-1].split(": error: ")[-1].startswith("--can: ")

@@ -13,6 +13,7 @@ from emulators.patient import NOMINAL_PATIENT, table_patient
 from emulators.pump_model import PumpConfig
 from emulators.rig import CLOCKS, Rig, RigConfig
 from emulators.serial_device import SerialLineError, SerialLineGone, protocol_baud
+from protocol.links import LinkError
 from tools.cmd_patient import read_rates
 from tools.cmd_rig import can_option, dialect_argument, dialect_option, sync_argument, sync_option
 from tools.records import read_trend
@@ -86,6 +87,10 @@ def _serve(config: RigConfig, what: str, port_options: dict[str, str]) -> int:
         except SerialLineError as error:   # taken between the check and now
             raise UsageError(serial_port_error(error, port_options.get(error.line, error.line),
                                                protocol_baud(error.line, config.bis_mode))) from None
+        except LinkError as error:         # the CAN configuration python-can refused
+            if config.can is None:
+                raise
+            raise UsageError(f"--can: {error}") from None
         print(f"{what}: {json.dumps(endpoints)}", file=sys.stderr, flush=True)
         rig.run()
     except SerialLineGone as error:

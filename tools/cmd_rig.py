@@ -10,6 +10,7 @@ from pathlib import Path
 from emulators.clock_server import HangGuard
 from emulators.rig import BIS_MODES, CLOCKS, PUMP_FACES, Rig
 from emulators.serial_device import SerialLineError, SerialLineGone, protocol_baud
+from protocol.links import LinkError
 from protocol.asena import DEFAULT_DIALECT, DIALECT_HELP, DIALECTS
 from tools.rig_setup import check_serial_ports, rig_config, serial_port_error
 from tools.scenario import ScenarioError, load_scenario
@@ -159,6 +160,10 @@ def run(args) -> int:
         except SerialLineError as error:   # taken between the check and now
             raise UsageError(serial_port_error(error, port_options[error.line],
                                                protocol_baud(error.line, config.bis_mode))) from None
+        except LinkError as error:         # the CAN configuration python-can refused
+            if config.can is None:
+                raise
+            raise UsageError(f"--can: {error}") from None
         print(f"rig: {config.clock} clock, patient {config.patient_label}, {config.duration_s} s; "
               f"endpoints: {json.dumps(endpoints)}", file=sys.stderr, flush=True)
         rig.run()
