@@ -40,7 +40,6 @@ class LoadedState:
     algorithm_state: dict
     supervisor_state: dict
     elapsed_s: float           # how long ago it was written (clock s, or wall s across clocks)
-    message: str
 
 
 class StateFile:
@@ -92,7 +91,7 @@ class StateFile:
         alg, sup = data.get("algorithm_state"), data.get("supervisor_state")
         if not isinstance(alg, dict) or not isinstance(sup, dict):
             return None, f"state file {path} lacks the algorithm's or the supervisor's state: ignored"
-        return LoadedState(alg, sup, elapsed, ""), f"state file {path} taken over ({elapsed:.1f} s old)"
+        return LoadedState(alg, sup, elapsed), f"state file {path} taken over ({elapsed:.1f} s old)"
 
     def _elapsed(self, data: dict, clock) -> float | None:
         saved_t, saved_wall = data.get("t_s"), data.get("wall_s")
@@ -133,13 +132,6 @@ class StateFile:
         self.error = None
         self.saves += 1
         return True
-
-    def remove(self) -> None:
-        for p in (self.path, self.path.with_name(self.path.name + ".tmp")):
-            try:
-                p.unlink()
-            except FileNotFoundError:
-                pass
 
 
 def _finite(value) -> bool:

@@ -309,7 +309,6 @@ class Supervisor:
         is infusing, a state was taken over, or a stopped pump is restarted; a pump idle
         at 0 with no alarm and no state is a new anaesthetic, and the algorithm starts
         as designed (its first output is the induction's first rate)."""
-        s = self.settings
         self._rebase(t_s)
         self._start_t_s = t_s
         notes = []
