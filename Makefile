@@ -15,8 +15,10 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install --quiet -e '.[test]'
 	touch $(STAMP)
 
+# Two workers, a test file per worker at a time (module fixtures such as the quick fault
+# study run once); `$(PY) -m pytest` alone runs them one by one.
 test: $(STAMP)
-	$(PY) -m pytest
+	$(PY) -m pytest -n 2 --dist loadfile
 
 demo: $(STAMP)
 	$(VENV)/bin/hil demo

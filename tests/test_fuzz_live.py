@@ -510,9 +510,10 @@ def asena_query(host, decoder, text: bytes) -> asena.AsenaFrame:
 
 
 def test_asena_serves_after_a_1_mib_random_flood(pump, asena_host):
-    """1 MiB of random bytes: the pump answers each refused frame in it (BAD_FRAME,
-    BAD_CRC) and nothing else; then INST_SERIALNO gets its reply with a correct
-    CRC. Every reply during the flood decodes.
+    """1 MiB of random bytes: the pump answers refused frames in it (BAD_FRAME,
+    BAD_CRC) and nothing else, as many as its line carries; once it is silent,
+    INST_SERIALNO gets its reply with a correct CRC. Every reply during the
+    flood decodes.
 
     Memory bound: VmRSS growth and VmHWM peak < 1 MiB: the decoder holds at
     most one 256-byte frame, the port at most 4 KiB of replies for a slow
@@ -525,9 +526,13 @@ def test_asena_serves_after_a_1_mib_random_flood(pump, asena_host):
     t0 = time.monotonic()
     host.write(flood_bytes(3))
     write_s = time.monotonic() - t0
+    # The pump answers what it can of the flood at its line rate (38400 baud); what would
+    # not fit its 4 KiB transmit backlog is lost, as on a real line, which could not have
+    # carried the flood in that time either. Once it has fallen silent it serves again.
+    refusals = drain_until_quiet(host, decoder, quiet_s=1.0, timeout_s=120.0)
     host.write(asena_frame(b"INST_SERIALNO"))
-    replies = collect(host, decoder, lambda it: bool(it) and it[-1].command == "INST_SERIALNO", 10.0,
-                      "the INST_SERIALNO reply")
+    replies = refusals + collect(host, decoder, lambda it: bool(it) and it[-1].command == "INST_SERIALNO",
+                                 10.0, "the INST_SERIALNO reply")
     served_s = time.monotonic() - t0
     after = pump.memory_kib()
     assert replies[-1].fields == serial_no.fields and len(serial_no.fields) == 2 and serial_no.fields[1]
