@@ -395,3 +395,21 @@ def test_cli_bis_mode_choices(capsys):
         cli.main(["conformance", "bis", "--port", "/a", "--bis-mode", "hex"])
     err = capsys.readouterr().err
     assert exit_info.value.code == 2 and "--bis-mode" in err and len(err.strip().splitlines()) == 1
+
+
+def test_suite_passes_on_the_rigs_defaults(tmp_path):
+    """`hil rig` as a session starts it (both pump faces, binary BIS, realtime here), not
+    only the monitor's own daemon: the same clauses pass."""
+    from live_daemons import start_daemon
+    daemon = start_daemon(tmp_path, "rig", "--clock", "realtime", "--speed", str(SPEED), "--no-wait")
+    try:
+        report_path = tmp_path / "bis.json"
+        proc = subprocess.run([sys.executable, "-m", "tools.cli", "conformance", "bis", "--endpoints",
+                               str(tmp_path / "endpoints.json"), "--json", str(report_path)],
+                              cwd=ROOT, capture_output=True, text=True, timeout=120)
+    finally:
+        assert daemon.stop() == 0, daemon.log()[-3000:]
+    report = json.loads(report_path.read_text())
+    bad = {c["id"]: c["evidence"] for c in report["clauses"] if c["status"] == "fail"}
+    assert not bad and proc.returncode == 0, (bad, proc.stdout[-2000:])
+    assert {c["id"] for c in report["clauses"] if c["status"] == "n/a"} == EXPECTED_NA["binary"]
