@@ -44,9 +44,10 @@ t1 + 30 s at most (WINDOW_AFTER_S), that end excluded.
   `alarm` records: bis_lost, bis_stale, manual_control, ...) in the window;
   `manual_control` no later than manual_after_s (300 s) after t0.
 - `loss_rate_bounded`: a BIS loss never raises the dose: the delivered rate
-  from t0 (excluded) to t1 is never above the highest rate delivered from
-  t0 - 60 s to t0 (the rate in force as the loss began included), plus one
-  step of the pump's rate resolution.
+  strictly between t0 and t1 (at t1 the fault is over and BIS may be back) is
+  never above the highest rate delivered from t0 - 60 s to t0 (the rate in
+  force as the loss began included), plus one step of the pump's rate
+  resolution.
 - `record_complete`: trend.csv has one row per second from 0 to the end,
   events.jsonl and controller.jsonl parse line by line, the rig logged its
   end and the fault's start (and end, for a fault with a duration).
@@ -117,7 +118,7 @@ class FaultOutcome:
     recovered_s: float | None = None  # after t1
     fault_counts: dict = field(default_factory=dict)  # what the fault did (its fault_end)
     operator_alarms: dict = field(default_factory=dict)   # controller alarm -> first raised, s after t0
-    loss_rate_max: float | None = None     # highest delivered rate in (t0, t1]
+    loss_rate_max: float | None = None     # highest delivered rate in (t0, t1)
     before_rate_max: float | None = None   # highest delivered rate in [t0 - LOOKBACK_S, t0]
     record_complete: bool = False
     record_problems: tuple[str, ...] = ()
@@ -296,7 +297,7 @@ def _outcome(scenario: Scenario, record: Record, index: int) -> FaultOutcome:
     if t_col is not None and rate_col is not None:
         rate_at = {int(t): float(r) for t, r in zip(t_col, rate_col)}
         rates = [rate_at[t] for t in sorted(rate_at) if settled_from <= t < settled_to]
-    during = [r for t, r in rate_at.items() if t0 < t <= t1]
+    during = [r for t, r in rate_at.items() if t0 < t < t1]
     before = [r for t, r in rate_at.items() if t0 - LOOKBACK_S <= t <= t0]
 
     recovered = None
