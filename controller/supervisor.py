@@ -99,7 +99,7 @@ class SupervisorSettings:
     hold_s: float = 15.0                   # 3 ASCII lines (5 s) or 15 binary frames missed: say so
     fallback_after_s: float = 60.0         # no valid BIS for a minute: fall back
     fallback: str = "rate"                 # "rate": the recent delivered rate, capped; "stop": 0
-    fallback_max_mg_min: float = 10.0      # about half the maintenance rate the paper's patients need
+    fallback_max_mg_min: float = 30.0      # above the maintenance rates of the paper's patients (20-27 at BIS 50), below induction rates
     fallback_lookback_s: float = 60.0      # the fallback rate is the mean delivered in this window before the loss
     manual_after_s: float = 300.0          # no valid BIS for 5 min: hand over to a person
     resume_after_s: float = 15.0           # valid BIS this long after a fallback before control resumes
