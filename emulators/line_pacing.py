@@ -80,3 +80,70 @@ class LinePacer:
 
     def __repr__(self) -> str:
         return f"LinePacer({self.baud} baud, speed {self.speed:g})"
+
+
+class PacedWrites:
+    """The write side a device port shares (emulators/pty_port.py PtyPort,
+    emulators/serial_device.py SerialDevicePort): what the line (a pacer) or the
+    reader's kernel queue will not take yet waits in `_pending`, at most
+    `max_pending_bytes`; a write that does not fit is dropped whole, counted in
+    `stats.dropped_overflow_bytes` / `dropped_writes`. The port provides `_pending`
+    (a bytearray), `max_pending_bytes`, `pacer` (a LinePacer or None), `stats` and
+    `_os_write(data) -> bytes written` (never blocking)."""
+
+    _queue_full = False      # the last paced write met a full kernel queue
+
+    def _queue_write(self, data: bytes) -> int:
+        """Send or queue `data`; the bytes accepted (0: dropped whole)."""
+        if self._pending:
+            if len(self._pending) + len(data) > self.max_pending_bytes:
+                self._drop_overflow(len(data))
+                return 0
+            self._pending += data
+            self._flush_pending()
+            return len(data)
+        sent = self._line_write(data)
+        rest = len(data) - sent
+        if rest == 0:
+            return sent
+        if rest <= self.max_pending_bytes:
+            self._pending += data[sent:]
+            return len(data)
+        self._drop_overflow(rest)
+        if self.pacer is not None:
+            self.pacer.reset()
+        return sent
+
+    def _drop_overflow(self, n: int) -> None:
+        self.stats.dropped_overflow_bytes += n
+        self.stats.dropped_writes += 1
+
+    def _line_write(self, data) -> int:
+        """Write what the line has carried by now (all of it without a pacer)."""
+        pacer = self.pacer
+        if pacer is None:
+            return self._os_write(data)
+        n = pacer.allowance(len(data))
+        sent = self._os_write(data[:n]) if n else 0
+        pacer.sent(sent, len(data) - sent)
+        self._queue_full = sent < n
+        return sent
+
+    def _flush_pending(self) -> None:
+        n = self._line_write(self._pending)
+        del self._pending[:n]
+
+    def tx_due_s(self) -> float | None:
+        """Wall seconds until the pacer lets the next piece of the pending bytes go (0: now;
+        None: nothing waits for the line, or no pacer). Bytes that wait for a slow reader
+        have no due time (the event loop would spin on them): they go at the port's next
+        call, as without a pacer."""
+        if self.pacer is None or not self._pending or self._queue_full:
+            return None
+        return self.pacer.due_in(len(self._pending))
+
+    @property
+    def pending_bytes(self) -> int:
+        """Bytes waiting in the port for the line (a pacer) or a slow reader (never above
+        max_pending_bytes)."""
+        return len(self._pending)

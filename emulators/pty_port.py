@@ -80,7 +80,7 @@ import tty
 from dataclasses import dataclass
 from pathlib import Path
 
-from emulators.line_pacing import LinePacer
+from emulators.line_pacing import LinePacer, PacedWrites
 
 DEFAULT_MAX_PENDING_BYTES = 4096
 _READ_CHUNK = 65536
@@ -122,7 +122,7 @@ def _set_raw(fd: int) -> None:
     termios.tcsetattr(fd, termios.TCSANOW, attrs)
 
 
-class PtyPort:
+class PtyPort(PacedWrites):
     """One serial device end: `write`, `read_available`, `fileno`, `close`."""
 
     def __init__(self, link_path: str | os.PathLike, *, capture_path: str | os.PathLike | None = None,
@@ -133,7 +133,6 @@ class PtyPort:
         self.link_path = Path(link_path)
         self.max_pending_bytes = max_pending_bytes
         self.pacer = pacer
-        self._reader_full = False         # the last paced write met a full kernel queue
         self.stats = PtyStats()
         self._pending = bytearray()
         self._closed = False
@@ -264,28 +263,7 @@ class PtyPort:
             self.stats.dropped_no_reader_bytes += len(data)
             self.stats.dropped_writes += 1
             return 0
-        if self._pending:
-            if len(self._pending) + len(data) > self.max_pending_bytes:
-                self._drop_overflow(len(data))
-                return 0
-            self._pending += data
-            self._flush_pending()
-            return len(data)
-        sent = self._line_write(data)
-        rest = len(data) - sent
-        if rest == 0:
-            return sent
-        if rest <= self.max_pending_bytes:
-            self._pending += data[sent:]
-            return len(data)
-        self._drop_overflow(rest)
-        if self.pacer is not None:
-            self.pacer.reset()
-        return sent
-
-    def _drop_overflow(self, n: int) -> None:
-        self.stats.dropped_overflow_bytes += n
-        self.stats.dropped_writes += 1
+        return self._queue_write(data)
 
     def _os_write(self, data) -> int:
         try:
@@ -298,36 +276,6 @@ class PtyPort:
             raise
         self.stats.bytes_written += n
         return n
-
-    def _line_write(self, data) -> int:
-        """Write what the line has carried by now (all of it without a pacer)."""
-        pacer = self.pacer
-        if pacer is None:
-            return self._os_write(data)
-        n = pacer.allowance(len(data))
-        sent = self._os_write(data[:n]) if n else 0
-        pacer.sent(sent, len(data) - sent)
-        self._reader_full = sent < n
-        return sent
-
-    def _flush_pending(self) -> None:
-        n = self._line_write(self._pending)
-        del self._pending[:n]
-
-    def tx_due_s(self) -> float | None:
-        """Wall seconds until the pacer lets the next piece of the pending bytes go (0: now;
-        None: nothing waits for the line, or no pacer). Bytes that wait for a slow reader
-        have no due time (the event loop would spin on them): they go at the port's next
-        call, as without a pacer."""
-        if self.pacer is None or not self._pending or self._reader_full:
-            return None
-        return self.pacer.due_in(len(self._pending))
-
-    @property
-    def pending_bytes(self) -> int:
-        """Bytes waiting in the port for the line (a pacer) or a slow reader (never above
-        max_pending_bytes)."""
-        return len(self._pending)
 
     def read_available(self, max_bytes: int = _READ_CHUNK) -> bytes:
         """Whatever the host has written, without blocking (b"" when nothing)."""

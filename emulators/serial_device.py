@@ -40,7 +40,7 @@ import termios
 
 import serial
 
-from emulators.line_pacing import LinePacer
+from emulators.line_pacing import LinePacer, PacedWrites
 from emulators.pty_port import DEFAULT_MAX_PENDING_BYTES, PtyCounts, PtyPort, PtyStats
 from protocol.links import ASENA_BAUD, BIS_ASCII_BAUD, BIS_BINARY_BAUD, LinkError
 
@@ -116,7 +116,7 @@ def _reason(error: Exception) -> str:
     return text
 
 
-class SerialDevicePort:
+class SerialDevicePort(PacedWrites):
     """One serial device end on an existing port: `write`, `read_available`, `fileno`, `close`."""
 
     attached = None          # a real line cannot tell whether anyone listens
@@ -133,7 +133,6 @@ class SerialDevicePort:
         self.pacer = pacer
         self.stats = PtyStats()
         self._pending = bytearray()
-        self._queue_full = False          # the last write met a full output queue
         self._closed = False
         self._tx_capture = self._rx_capture = None
         self._serial = open_device(url_or_path, baud, line)
@@ -175,28 +174,7 @@ class SerialDevicePort:
                 self._tx_capture.write(data)
 
     def _write(self, data: bytes) -> int:
-        if self._pending:
-            if len(self._pending) + len(data) > self.max_pending_bytes:
-                self._drop_overflow(len(data))
-                return 0
-            self._pending += data
-            self._flush_pending()
-            return len(data)
-        sent = self._line_write(data)
-        rest = len(data) - sent
-        if rest == 0:
-            return sent
-        if rest <= self.max_pending_bytes:
-            self._pending += data[sent:]
-            return len(data)
-        self._drop_overflow(rest)
-        if self.pacer is not None:
-            self.pacer.reset()
-        return sent
-
-    def _drop_overflow(self, n: int) -> None:
-        self.stats.dropped_overflow_bytes += n
-        self.stats.dropped_writes += 1
+        return self._queue_write(data)
 
     def _os_write(self, data) -> int:
         try:
@@ -210,32 +188,6 @@ class SerialDevicePort:
             raise
         self.stats.bytes_written += n
         return n
-
-    def _line_write(self, data) -> int:
-        pacer = self.pacer
-        if pacer is None:
-            n = len(data)
-            sent = self._os_write(data)
-        else:
-            n = pacer.allowance(len(data))
-            sent = self._os_write(data[:n]) if n else 0
-            pacer.sent(sent, len(data) - sent)
-        self._queue_full = sent < n
-        return sent
-
-    def _flush_pending(self) -> None:
-        n = self._line_write(self._pending)
-        del self._pending[:n]
-
-    def tx_due_s(self) -> float | None:
-        """Wall seconds until the next piece of the pending bytes may go (see PtyPort.tx_due_s)."""
-        if self.pacer is None or not self._pending or self._queue_full:
-            return None
-        return self.pacer.due_in(len(self._pending))
-
-    @property
-    def pending_bytes(self) -> int:
-        return len(self._pending)
 
     def read_available(self, max_bytes: int = _READ_CHUNK) -> bytes:
         """Whatever arrived from the host, without blocking (b"" when nothing)."""
