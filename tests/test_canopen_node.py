@@ -376,7 +376,11 @@ def test_the_controller_produces_the_sync_for_a_rig_that_does_not(tmp_path):
                                    "--algorithm", "pid", "--log", str(log_path)],
                                   stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     try:
-        time.sleep(12.0)
+        deadline = time.monotonic() + 60.0           # started (a loaded machine takes seconds)
+        while b'"kind":"pump_connected"' not in (log_path.read_bytes() if log_path.exists() else b""):
+            assert controller.poll() is None and time.monotonic() < deadline, controller.stderr.read()
+            time.sleep(0.1)
+        time.sleep(10.0)
     finally:
         controller.terminate()
         assert controller.wait(10) == 0, controller.stderr.read()
