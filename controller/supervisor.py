@@ -266,7 +266,6 @@ class Supervisor:
     def reset(self) -> None:
         self._t_prev_s: float | None = None       # last time seen
         self._start_t_s: float | None = None
-        self._start_rate = 0.0                     # what the pump delivered at start
         self._last_valid_t_s: float | None = None  # arrival time of the last valid sample
         self._valid_since_t_s: float | None = None  # the current run of valid samples began then
         self._last_reject: tuple[str, ...] = ()
@@ -338,7 +337,7 @@ class Supervisor:
             else:
                 notes.append("the pump is idle: a new anaesthetic")
         rate = min(self.rate_max_mg_min, max(0.0, float(rate)))
-        self._start_rate = self._bis_rate = self.rate_mg_min = rate
+        self._bis_rate = self.rate_mg_min = rate
         # the rate the pump holds (or is told at once) is the accepted one: no bump under a cap
         self._accepted_rate = rate if not pump_stopped_by_alarm else 0.0
         self._record_delivered(t_s, rate)
